@@ -1,0 +1,18 @@
+"""Python client for the OrbitGrasp grasp-detection service.
+
+Depends only on httpx, numpy and pydantic: it installs and imports on a robot
+controller without torch, pybullet or open3d.
+"""
+
+from ._client import OrbitGraspClient
+from ._errors import APIConnectionError, APIError, APIStatusError, APITimeoutError
+
+__version__ = "0.1.0"
+__all__ = [
+    "OrbitGraspClient",
+    "APIError",
+    "APIStatusError",
+    "APIConnectionError",
+    "APITimeoutError",
+    "__version__",
+]

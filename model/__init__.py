@@ -1,0 +1,1 @@
+"""The model package: geometry, point clouds, the network and the detection pipeline."""

@@ -1,0 +1,3 @@
+from orbitgrasp.cli import main
+
+raise SystemExit(main())

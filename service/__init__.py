@@ -1,0 +1,1 @@
+"""The OrbitGrasp inference service (FastAPI): :func:`create_app` builds it, ``orbitgrasp serve`` runs it."""

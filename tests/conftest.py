@@ -1,0 +1,68 @@
+"""Shared fixtures: a real uvicorn server on 127.0.0.1 and the benchmark object folder."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_OBJECTS = ROOT.parent / "shared" / "objects"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_server(*args: str, env: dict[str, str] | None = None, timeout: float = 60.0):
+    """``orbitgrasp serve`` in a subprocess on a free loopback port; waits for /readyz."""
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "orbitgrasp", "serve", "--host", "127.0.0.1", "--port", str(port), *args],
+        env={**os.environ, **(env or {})},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited early:\n{proc.stdout.read()}")
+        try:
+            if httpx.get(f"{url}/readyz", timeout=1.0).status_code == 200:
+                return proc, url
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError(f"server not ready within {timeout} s")
+
+
+@pytest.fixture(scope="session")
+def server_url() -> Iterator[str]:
+    proc, url = start_server()
+    try:
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+@pytest.fixture(scope="session")
+def shared_objects() -> Path:
+    if not SHARED_OBJECTS.is_dir():
+        pytest.skip("../shared/objects is absent")
+    return SHARED_OBJECTS
