@@ -1,7 +1,8 @@
 """The bundled default model: what the service and the benchmark load unless told otherwise.
 
-Until a trained model is shipped in ``model/weights/``, the default is a clearly labelled
-untrained placeholder.
+Until trained weights are shipped at :data:`DEFAULT_WEIGHTS`, the default is a clearly
+labelled **untrained placeholder**: the default preset's network with weights drawn from a
+fixed seed (so every process serves the same placeholder), whose predictions mean nothing.
 """
 
 from __future__ import annotations
@@ -9,20 +10,64 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-__all__ = ["DEFAULT_WEIGHTS", "describe_default_model"]
+import torch
+
+from .config import DEFAULT_PRESET, config_to_dict, get_preset
+from .detection import Detector
+from .network import GraspQualityNet
+
+__all__ = ["DEFAULT_WEIGHTS", "PLACEHOLDER_SEED", "load_detector"]
 
 #: Where the shipped, trained default weights live (absent until one is trained).
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "default.safetensors"
+#: Seed of the untrained placeholder's initial weights.
+PLACEHOLDER_SEED = 0
 
 
-def describe_default_model(path: Path | None = None) -> dict[str, Any]:
-    """The model card of the weights at ``path`` (default: the bundled model)."""
-    path = path or DEFAULT_WEIGHTS
-    if not path.exists():
-        return {
-            "name": "untrained-placeholder",
-            "trained": False,
-            "version": "0",
-            "note": "No trained weights are bundled yet; predictions are not meaningful.",
+def _placeholder() -> tuple[GraspQualityNet, dict[str, Any]]:
+    config = get_preset(DEFAULT_PRESET)
+    state = torch.random.get_rng_state()
+    try:
+        torch.manual_seed(PLACEHOLDER_SEED)
+        network = GraspQualityNet(config)
+    finally:
+        torch.random.set_rng_state(state)
+    card = {
+        "name": "untrained-placeholder",
+        "version": "0",
+        "trained": False,
+        "preset": DEFAULT_PRESET,
+        "parameters": network.num_parameters(),
+        "config": config_to_dict(config),
+        "sha256": None,
+        "note": f"No trained weights are bundled yet: random initial weights (seed {PLACEHOLDER_SEED}); "
+        "predictions are not meaningful.",
+    }
+    return network, card
+
+
+def load_detector(path: Path | None = None, *, device: str = "cpu") -> tuple[Detector, dict[str, Any]]:
+    """The detector for the weights at ``path`` (default: the bundled model) and its model card.
+
+    Raises:
+        FileNotFoundError: ``path`` is given and does not exist.
+    """
+    if path is None and not DEFAULT_WEIGHTS.exists():
+        network, card = _placeholder()
+    else:
+        from .weights import load_weights, sha256_file
+
+        path = Path(path or DEFAULT_WEIGHTS)
+        if not path.exists():
+            raise FileNotFoundError(f"model weights not found: {path}")
+        network, metadata = load_weights(path)
+        card = {
+            "name": metadata.get("name", path.stem),
+            "version": metadata.get("version", "unknown"),
+            "trained": True,
+            "parameters": network.num_parameters(),
+            "config": config_to_dict(network.config),
+            "sha256": sha256_file(path),
+            "metadata": metadata,
         }
-    raise NotImplementedError("loading trained weights lands with the network")
+    return Detector(network, device=device), card

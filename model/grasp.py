@@ -32,7 +32,11 @@ class GripperSpec:
         finger_depth: length of the finger pads along the approach.
         contact_clearance: gap between the contact point and the near finger when open.
         finger_box: full extents (x, y, z) in the hand frame of the box each finger is
-            checked with against the table (conservative: it also covers the finger root).
+            checked with against the table; its far end along the approach is at the
+            fingertips, ``tip_ahead_of_tcp`` beyond the TCP, and it reaches back towards
+            the hand (so it also covers the finger root).
+        tip_ahead_of_tcp: distance along the approach from the TCP to the fingertips
+            (half the pad depth: the TCP sits at the middle of the pads).
         tcp_to_hand_origin: distance along the approach from the hand body origin
             (the flange side) to the TCP.
         table_backoff_step, table_backoff_max: a grasp whose finger boxes reach below
@@ -44,6 +48,7 @@ class GripperSpec:
     finger_depth: float = 0.05
     contact_clearance: float = 0.008
     finger_box: tuple[float, float, float] = (0.018, 0.009, 0.09)
+    tip_ahead_of_tcp: float = 0.025
     tcp_to_hand_origin: float = 0.0625
     table_backoff_step: float = 0.0005
     table_backoff_max: float = 0.007

@@ -116,7 +116,9 @@ def table_backoff(
     # Vertical half-extent of a box with axes R: sum_i half_i |R[2, i]|.
     reach = (rotations[..., 2, :].abs() * half).sum(-1)
     side = spec.max_opening / 2.0 + half[1]
-    finger_z = positions[..., 2:3] + torch.stack([side, -side]).to(positions) * y_axis[..., 2:3]
+    ahead = spec.tip_ahead_of_tcp - half[2]  # box centre along the approach, from the TCP
+    centre_z = positions[..., 2] + ahead * z_axis[..., 2]
+    finger_z = centre_z[..., None] + torch.stack([side, -side]).to(positions) * y_axis[..., 2:3]
     lowest = finger_z.min(-1).values - reach  # (...,)
     deficit = (table_height - lowest).clamp_min(0.0)
     rise_per_metre = -z_axis[..., 2]  # moving back along -z raises by -z_z per metre

@@ -24,3 +24,4 @@ class Settings(BaseSettings):
     model_path: Path | None = None  # None: the bundled default model
     device: Literal["cpu", "cuda"] = "cpu"
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+    warm_up: bool = True  # one detection on a synthetic scene before /readyz says ready

@@ -2,6 +2,11 @@
 
 Run: ``python -m orbitgrasp.model.benchmarks.geometry [--json] [--repeats N] [--device cpu|cuda]``.
 
+On a shared machine run it with ``OMP_WAIT_POLICY=PASSIVE``: torch's OpenMP threads
+spin-wait by default, and when another process holds a core the small torch ops
+(FPS, build_neighbourhoods, radius_neighbors) were measured 10-60x slower. The
+header prints the policy in force.
+
 Prints one row per operation: its size, the median and the minimum wall time over
 ``--repeats`` runs (after one warm-up run) and a throughput where one applies. The
 scene-scale rows use :func:`~orbitgrasp.model.benchmarks._synthetic.synthetic_depth_scene`
@@ -13,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -220,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
         "device": args.device,
         "threads": args.threads,
         "repeats": args.repeats,
+        "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY", "unset"),
     }
     if args.json:
         json.dump({"meta": meta, "rows": [asdict(r) for r in rows]}, sys.stdout, indent=2)

@@ -1,0 +1,353 @@
+"""``orbitgrasp bench``: parameters, FLOPs, time and memory of the grasp-quality network.
+
+Usage (also ``python -m orbitgrasp.model.benchmarks.network``)::
+
+    orbitgrasp bench [--preset P ...] [--k K] [--points N] [--device cpu|cuda]
+                     [--dtype fp32|bf16] [--json] [--list] [--component so2] [--scene]
+
+Per preset (default: :data:`orbitgrasp.model.config.DEFAULT_PRESET`) and per ``k`` (default
+1 and 10): parameters, forward FLOPs (matmuls, counted analytically by
+``GraspQualityNet.flops``), inference time (graph building + forward, ``torch.no_grad``,
+best of ``--repeat``), achieved GFLOP/s, training-step time (forward + backward, train mode,
+one step) and peak memory (CPU: peak RSS of the process during the call, reset through
+``/proc/self/clear_refs``; CUDA: ``max_memory_allocated``). Inputs are synthetic tabletop
+neighbourhoods (:func:`synthetic_neighbourhoods`: voxel-downsampled surfaces of boxes,
+cylinders and spheres on a table, 5.5 mm voxels, ``--points`` nearest points around FPS
+centres). ``--component so2`` times one SO(2) convolution (gather, rotation into the edge
+frames, radial weights, the SO(2) linear map) against a straightforward implementation.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+
+import torch
+
+from ..cloud import farthest_point_sampling, knn
+from ..config import DEFAULT_PRESET, PRESETS, get_preset
+from ..network import GraspQualityNet, configure_cpu_allocator
+
+__all__ = ["main", "synthetic_scene", "synthetic_neighbourhoods", "ROOFLINE_GFLOPS"]
+
+#: Measured matmul rooflines of the project's 2-core CPU (machine notes), GFLOP/s.
+ROOFLINE_GFLOPS = {"fp32": 170.0, "bf16": 450.0}
+
+
+# --------------------------------------------------------------------------- inputs
+def synthetic_scene(seed: int = 0, *, voxel: float = 0.0055, objects: int = 5, dtype: torch.dtype = torch.float32):
+    """A tabletop scene: the table (0.3 m square, z = 0) and boxes, cylinders, spheres on it.
+
+    Surface samples with exact outward normals, voxel-downsampled (first sample per
+    cell). Returns ``(points (N, 3), normals (N, 3))``, metres, z up; deterministic.
+    """
+    g = torch.Generator().manual_seed(seed)
+    f64 = torch.float64
+
+    def u(*shape):
+        return torch.rand(*shape, generator=g, dtype=f64)
+
+    up = torch.tensor([[0.0, 0.0, 1.0]], dtype=f64)
+    n_table = 40000
+    pts = [torch.cat([u(n_table, 2) * 0.3, torch.zeros(n_table, 1, dtype=f64)], 1)]
+    nrm = [up.expand(n_table, 3)]
+    for j in range(objects):
+        c = torch.cat([0.06 + u(2) * 0.18, torch.zeros(1, dtype=f64)])
+        m = 20000
+        if j % 3 == 0:  # sphere resting on the table
+            r = 0.02 + 0.02 * u(1)
+            d = torch.randn(m, 3, generator=g, dtype=f64)
+            d = d / d.norm(dim=-1, keepdim=True)
+            p, q = c + up[0] * r + r * d, d
+        elif j % 3 == 1:  # upright cylinder with its top cap
+            r, h = 0.015 + 0.02 * u(1), 0.04 + 0.08 * u(1)
+            a, z = u(m) * 2 * math.pi, u(m) * h
+            side = torch.stack([torch.cos(a), torch.sin(a), torch.zeros_like(a)], 1)
+            p = c + side * r + z[:, None] * up[0]
+            mc = m // 4
+            rr, aa = r * torch.sqrt(u(mc)), u(mc) * 2 * math.pi
+            top = c + torch.stack([rr * torch.cos(aa), rr * torch.sin(aa), h.expand(mc)], 1)
+            p, q = torch.cat([p, top]), torch.cat([side, up.expand(mc, 3)])
+        else:  # box with a random yaw (no bottom face)
+            size = 0.03 + 0.06 * u(3)
+            face = torch.randint(0, 5, (m,), generator=g)
+            loc = u(m, 3) - 0.5
+            axis = torch.tensor([0, 0, 1, 1, 2])[face]
+            sign = torch.tensor([-1.0, 1, -1, 1, 1], dtype=f64)[face]
+            loc[torch.arange(m), axis] = 0.5 * sign
+            q = torch.zeros(m, 3, dtype=f64)
+            q[torch.arange(m), axis] = sign
+            p = loc * size
+            p[:, 2] += size[2] / 2
+            yaw = u(1)[0] * 2 * math.pi
+            rot = torch.tensor([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1.0]], dtype=f64)
+            p, q = p @ rot.T + c, q @ rot.T
+        pts.append(p)
+        nrm.append(q)
+    p, q = torch.cat(pts), torch.cat(nrm)
+    cell = torch.floor(p / voxel).long()
+    key = (cell[:, 0] * 4096 + cell[:, 1]) * 4096 + cell[:, 2]
+    _, inv = torch.unique(key, return_inverse=True)
+    first = torch.full((int(inv.max()) + 1,), p.shape[0], dtype=torch.long)
+    first = first.scatter_reduce(0, inv, torch.arange(p.shape[0]), "amin")
+    return p[first].to(dtype), q[first].to(dtype)
+
+
+def synthetic_neighbourhoods(k: int, points: int = 800, *, seed: int = 0, dtype: torch.dtype = torch.float32):
+    """``k`` neighbourhoods of ``points`` points each as a ragged batch.
+
+    Centres: FPS over the object points (above the table) of :func:`synthetic_scene`;
+    each neighbourhood: the ``points`` nearest scene points, mean-centred. Returns
+    ``(points (k * points, 3), normals, batch (k * points,))``.
+    """
+    p, n = synthetic_scene(seed, dtype=dtype)
+    obj = p[:, 2] > 0.005
+    centres = p[obj][farthest_point_sampling(p[obj], k)]
+    idx, _ = knn(centres, p, points)
+    pp = p[idx]  # (k, points, 3)
+    pp = pp - pp.mean(dim=1, keepdim=True)
+    batch = torch.arange(k).repeat_interleave(points)
+    return pp.reshape(-1, 3), n[idx].reshape(-1, 3), batch
+
+
+# --------------------------------------------------------------------------- measuring
+def _peak_reset(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+        return
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        pass
+
+
+def _peak_mb(device: torch.device) -> float:
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**20
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _timed(fn: Callable[[], object], device: torch.device, repeat: int) -> tuple[float, float]:
+    """Best wall time of ``repeat`` calls after one warm-up, and the peak memory (MiB) over them."""
+    fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    _peak_reset(device)
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        best = min(best, time.perf_counter() - t0)
+    return best, _peak_mb(device)
+
+
+def measure(preset: str, k: int, points: int, *, device: str, dtype: str, repeat: int, backward: bool) -> dict:
+    """One benchmark record (the keys of ``--json``)."""
+    dev = torch.device(device)
+    torch.manual_seed(0)
+    model = GraspQualityNet(get_preset(preset)).to(dev)
+    edge_dtype = torch.bfloat16 if dtype == "bf16" else None
+    model.set_edge_dtype(edge_dtype)
+    p, n, b = (t.to(dev) for t in synthetic_neighbourhoods(k, points))
+    model.eval()
+    with torch.no_grad():
+        graph = model.build_graph(p, b, k)
+        flops = model.flops(graph)
+        edges = graph.edge_counts(model.config)["total"]
+
+        def infer():
+            return model(p, n, b)
+
+        fwd, peak_fwd = _timed(infer, dev, repeat)
+    rec = {
+        "preset": preset, "params": model.num_parameters(), "flops_forward": flops, "forward_s": fwd,
+        "forward_backward_s": None, "peak_mem_mb": peak_fwd, "k": k, "points": points,
+        "device": dev.type, "dtype": dtype, "edges": edges, "gflops_per_s": flops / fwd / 1e9,
+        "threads": torch.get_num_threads(),
+    }
+    if backward:
+        model.train()
+
+        def step():
+            model.zero_grad(set_to_none=True)
+            out = model(p, n, b)
+            out.square().mean().backward()
+
+        rec["forward_backward_s"], rec["peak_mem_train_mb"] = _timed(step, dev, max(1, repeat // 2))
+    return rec
+
+
+def so2_component(preset: str, points: int, *, device: str, dtype: str, repeat: int) -> dict:
+    """Time the first SO(2) convolution of an attention block (ours and a straightforward one)."""
+    from ..nn import EdgeLayout
+    from ..so3 import edge_frames, wigner_D
+
+    dev = torch.device(device)
+    cfg = get_preset(preset)
+    torch.manual_seed(0)
+    model = GraspQualityNet(cfg).to(dev).eval()
+    att = model.down[0][0].attention
+    cd = torch.bfloat16 if dtype == "bf16" else torch.float32
+    p, n, b = (t.to(dev) for t in synthetic_neighbourhoods(1, points))
+    with torch.no_grad():
+        graph = model.build_graph(p, b, 1)
+        edges = graph.within[0]
+        x = torch.randn(points, cfg.num_coefficients, cfg.sphere_channels, device=dev, dtype=cd)
+        prep = att._prepare(cd)
+        wig = edges.wigner_for(cd)
+        rbf = edges.cached(("rbf", att.rbf.num_basis, cd), lambda: att.rbf(edges.length).to(cd))
+        lay: EdgeLayout = att.layout
+
+        def ours():
+            for e0, e1, d0, d1 in edges.chunks:
+                src, dst = edges.src[e0:e1], edges.dst[e0:e1]
+                msg = torch.bmm(wig[e0:e1], torch.cat([x.index_select(0, src), x.index_select(0, dst)], -1))
+                rad = att._radial_weights(rbf[e0:e1], prep).view(e1 - e0, lay.num_kept, -1)
+                att.conv1(msg, rad, prep["w1"])
+
+        full = wigner_D(edge_frames(edges.vectors), cfg.lmax).to(cd)
+        conv = att.conv1
+        kept = torch.tensor(lay.kept_index, device=dev)
+        rad_full = att._radial_weights(rbf, prep).view(-1, lay.num_kept, 2 * cfg.sphere_channels)
+        w0 = conv.weight_m0.to(cd)
+        wr = [w.to(cd) for w in conv.weight_real]
+        wi = [w.to(cd) for w in conv.weight_imag]
+
+        def naive():  # full Wigner product, gathered m-slices, four real products per m
+            msg = torch.cat([x[edges.src], x[edges.dst]], -1)
+            msg = torch.einsum("eij,ejc->eic", full, msg)[:, kept] * rad_full
+            e = msg.shape[0]
+            out = [msg[:, : cfg.lmax + 1].reshape(e, -1) @ w0]
+            offs = lay.block_offsets
+            for i in range(cfg.mmax):
+                half = (offs[i + 2] - offs[i + 1]) // 2
+                xp = msg[:, offs[i + 1] : offs[i + 1] + half].reshape(e, -1)
+                xm = msg[:, offs[i + 1] + half : offs[i + 2]].reshape(e, -1)
+                out += [xp @ wr[i] - xm @ wi[i], xp @ wi[i] + xm @ wr[i]]
+            return out
+
+        n_e = edges.num_edges
+        flops = conv.flops(n_e) + n_e * lay.rotation_flops(2 * cfg.sphere_channels) + att.radial.flops(n_e)
+        t_ours, _ = _timed(ours, dev, repeat)
+        t_naive, _ = _timed(naive, dev, max(1, repeat // 2))
+    roof = ROOFLINE_GFLOPS[dtype]
+    return {
+        "component": "so2", "preset": preset, "points": points, "edges": n_e, "dtype": dtype, "flops": flops,
+        "ours_s": t_ours, "ours_gflops_per_s": flops / t_ours / 1e9, "ours_roofline_frac": flops / t_ours / 1e9 / roof,
+        "naive_s": t_naive, "naive_gflops_per_s": flops / t_naive / 1e9, "roofline_gflops_per_s": roof,
+    }
+
+
+def scene_pass(preset: str, *, device: str, dtype: str, repeat: int) -> dict:
+    """The whole synthetic scene in one forward pass (no overlapping neighbourhoods)."""
+    dev = torch.device(device)
+    torch.manual_seed(0)
+    model = GraspQualityNet(get_preset(preset)).to(dev).eval()
+    model.set_edge_dtype(torch.bfloat16 if dtype == "bf16" else None)
+    p, n = (t.to(dev) for t in synthetic_scene(0))
+    with torch.no_grad():
+        b = torch.zeros(p.shape[0], dtype=torch.long, device=dev)
+        graph = model.build_graph(p - p.mean(0), b, 1)
+        flops = model.flops(graph)
+        t, peak = _timed(lambda: model(p, n, b), dev, repeat)
+    return {"component": "scene", "preset": preset, "points": int(p.shape[0]), "dtype": dtype, "flops_forward": flops,
+            "forward_s": t, "gflops_per_s": flops / t / 1e9, "peak_mem_mb": peak}
+
+
+# --------------------------------------------------------------------------- CLI
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="orbitgrasp bench", description=__doc__.split("\n")[0])
+    ap.add_argument("--preset", action="append", help=f"preset name (repeatable, or 'all'); default {DEFAULT_PRESET}")
+    ap.add_argument("--k", type=int, help="neighbourhoods per pass (default: 1 and 10)")
+    ap.add_argument("--points", type=int, default=800, help="points per neighbourhood (default 800)")
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    ap.add_argument("--dtype", default="bf16", choices=["fp32", "bf16"], help="dtype of the per-edge computation")
+    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    ap.add_argument("--repeat", type=int, default=3, help="timed calls per measurement (best is reported)")
+    ap.add_argument("--no-backward", action="store_true", help="skip the forward+backward measurement")
+    ap.add_argument("--component", choices=["so2"], help="time one component instead of the network")
+    ap.add_argument("--scene", action="store_true", help="also time the whole synthetic scene in one pass")
+    ap.add_argument("--json", action="store_true", help="one JSON object per line")
+    ap.add_argument("--list", action="store_true", help="list the presets with their parameter counts")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    torch.set_num_threads(args.threads)
+    if args.device == "cpu":
+        configure_cpu_allocator()
+    elif not torch.cuda.is_available():
+        print("error: --device cuda but CUDA is not available", file=sys.stderr)
+        return 2
+    if args.list:
+        for name, cfg in PRESETS.items():
+            params = GraspQualityNet(cfg).num_parameters()
+            if args.json:
+                print(json.dumps({"preset": name, "params": params, "default": name == DEFAULT_PRESET, "lmax": cfg.lmax,
+                                  "mmax": cfg.mmax, "channels": cfg.sphere_channels}))
+            else:
+                mark = "  (default)" if name == DEFAULT_PRESET else ""
+                print(f"{name:12s} {params / 1e6:7.2f} M params  lmax={cfg.lmax} mmax={cfg.mmax} "
+                      f"C={cfg.sphere_channels} blocks={cfg.num_attention_blocks}{mark}")
+        return 0
+    presets = args.preset or [DEFAULT_PRESET]
+    if "all" in presets:
+        presets = list(PRESETS)
+    for name in presets:
+        if name not in PRESETS:
+            print(f"error: unknown preset {name!r}; known: {', '.join(PRESETS)}", file=sys.stderr)
+            return 2
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    if not args.json:
+        print(f"# device={args.device} dtype={args.dtype} threads={torch.get_num_threads()} load(1 min)={load:.2f}")
+    for name in presets:
+        if args.component == "so2":
+            rec = so2_component(name, args.points, device=args.device, dtype=args.dtype, repeat=args.repeat)
+            if args.json:
+                print(json.dumps(rec))
+            else:
+                print(f"{name}: SO(2) conv, {rec['edges']} edges, {rec['flops'] / 1e9:.2f} GFLOP: ours {rec['ours_s'] * 1e3:.1f} ms "
+                      f"({rec['ours_gflops_per_s']:.0f} GFLOP/s, {100 * rec['ours_roofline_frac']:.0f}% of the {args.dtype} "
+                      f"roofline {rec['roofline_gflops_per_s']:.0f}); straightforward {rec['naive_s'] * 1e3:.1f} ms "
+                      f"({rec['naive_gflops_per_s']:.0f} GFLOP/s)")
+            continue
+        for k in [args.k] if args.k else [1, 10]:
+            rec = measure(name, k, args.points, device=args.device, dtype=args.dtype, repeat=args.repeat,
+                          backward=not args.no_backward and k == 1 or (not args.no_backward and args.k is not None))
+            if args.json:
+                print(json.dumps(rec))
+            else:
+                fb = rec["forward_backward_s"]
+                fbs = f"{fb:.3f} s (peak {rec['peak_mem_train_mb']:.0f} MB)" if fb is not None else "-"
+                print(f"{name:10s} k={k:<3d} params={rec['params'] / 1e6:.2f}M edges={rec['edges']} "
+                      f"fwd={rec['forward_s']:.3f} s {rec['flops_forward'] / 1e9:.1f} GFLOP "
+                      f"({rec['gflops_per_s']:.0f} GFLOP/s) peak={rec['peak_mem_mb']:.0f} MB  fwd+bwd={fbs}")
+            sys.stdout.flush()
+        if args.scene:
+            rec = scene_pass(name, device=args.device, dtype=args.dtype, repeat=args.repeat)
+            print(json.dumps(rec) if args.json else
+                  f"{name:10s} scene {rec['points']} points in one pass: {rec['forward_s']:.3f} s "
+                  f"({rec['gflops_per_s']:.0f} GFLOP/s) peak={rec['peak_mem_mb']:.0f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,248 @@
+"""The grasp-quality network: an EquiFormerV2 U-Net giving SH coefficients per point.
+
+``GraspQualityNet(config)(points (P, 3), normals (P, 3), batch (P,)) -> (P, (L+1)^2)``.
+``points`` are metres (each neighbourhood is re-centred on its mean inside, so the
+output is exactly translation invariant), ``normals`` unit, ``batch`` sorted segment ids
+of a ragged batch of neighbourhoods (``None``: one). Output row ``p`` holds the real SH
+coefficients (l-major, :mod:`orbitgrasp.model.so3`) of the quality logit on S^2 at point
+``p``: rotating the input by ``g`` multiplies them by the block-diagonal ``D(g)``.
+
+Structure (all sizes from :class:`NetworkConfig`):
+
+- graph (no gradients): level 0 is the input points; level ``i > 0`` the FPS sample
+  (ratio ``fps_ratios[i]``) of level ``i - 1``, per segment. Edges per level: radius graph
+  (``radii[i]``, at most ``max_neighbors[i]`` nearest) within the level, and from level
+  ``i - 1`` to level ``i`` (down-sampling); the up-sampling edges are the down-sampling
+  edges with source and target swapped. Zero-length edges are dropped.
+- embedding (:class:`PointEmbedding`); down path: per level, ``blocks_down[i]``
+  transformer blocks (the first, for ``i > 0``, on the down-sampling edges); up path from
+  the top: ``blocks_up[i]`` blocks (the first, below the top, on the up-sampling edges
+  with the down path's level-``i`` output as target and residual: the skip connection);
+  output: RMS norm and one attention block with one output channel.
+
+Ragged batches cost no padding: every op is over the concatenated points/edges.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from .cloud import farthest_point_sampling, radius_neighbors
+from .config import NetworkConfig
+from .nn import (
+    EdgeLayout,
+    EdgeSet,
+    EquivariantGraphAttention,
+    EquivariantRMSNorm,
+    PointEmbedding,
+    TransformerBlock,
+    build_edge_set,
+    drop_degenerate,
+    reverse_edges,
+)
+
+__all__ = ["GraspQualityNet", "Graph", "DEFAULT_EDGE_CHUNK", "configure_cpu_allocator"]
+
+#: Edges per chunk of the attention (a run-time knob: results do not depend on it).
+DEFAULT_EDGE_CHUNK = 2048
+
+
+@dataclass
+class Graph:
+    """The U-Net's levels for one input: positions, segment ids, sample indices, edge sets."""
+
+    positions: list[Tensor]
+    batches: list[Tensor]
+    samples: list[Tensor | None]  # samples[i]: indices into level i - 1 (None for level 0)
+    within: list[EdgeSet]
+    down: list[EdgeSet | None]  # down[i]: level i - 1 -> level i
+    up: list[EdgeSet | None]  # up[i]: level i -> level i - 1
+    num_segments: int
+
+    def edge_counts(self, config: NetworkConfig) -> dict[str, int]:
+        """Edges evaluated per attention block kind, and in total over the network."""
+        total = 0
+        for i in range(config.num_levels):
+            n_down = config.blocks_down[i] - (1 if i > 0 else 0)
+            n_up = config.blocks_up[i] - (1 if i < config.num_levels - 1 else 0)
+            total += (n_down + n_up) * self.within[i].num_edges
+            if i > 0:
+                total += self.down[i].num_edges + self.up[i].num_edges
+        total += self.within[0].num_edges  # output block
+        return {"total": total, **{f"within{i}": e.num_edges for i, e in enumerate(self.within)}}
+
+
+def configure_cpu_allocator(mmap_threshold: int = 1 << 30) -> bool:
+    """Keep large CPU tensors on glibc's heap instead of fresh ``mmap`` pages (call once per process).
+
+    glibc serves allocations above ``M_MMAP_THRESHOLD`` (at most 32 MiB by default) with
+    new pages that the kernel must fault in and zero on every call; the network's edge
+    tensors are of that size, and on the 2-core machine this costs 2-4x on memory-bound
+    ops. Raising the threshold and disabling trimming keeps freed memory for reuse
+    (peak RSS then stays at the high-water mark). Returns ``False`` where glibc's
+    ``mallopt`` is unavailable (other platforms), doing nothing. Not called on import.
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        m_trim_threshold, m_mmap_threshold = -1, -3
+        ok = libc.mallopt(m_mmap_threshold, int(mmap_threshold)) == 1
+        return ok and libc.mallopt(m_trim_threshold, 2**31 - 1) == 1
+    except (OSError, AttributeError):
+        return False
+
+
+def _segment_mean_centre(points: Tensor, batch: Tensor, num_segments: int) -> Tensor:
+    sums = points.new_zeros(num_segments, 3).index_add_(0, batch, points)
+    counts = torch.bincount(batch, minlength=num_segments).clamp_min(1).to(points.dtype)
+    return points - (sums / counts[:, None])[batch]
+
+
+class GraspQualityNet(nn.Module):
+    """See the module doc. ``edge_chunk_size``: edges per attention chunk (run time)."""
+
+    def __init__(self, config: NetworkConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.edge_chunk_size = DEFAULT_EDGE_CHUNK
+        c = config
+        self.layout = EdgeLayout(c.lmax, c.mmax)
+        attention = dict(
+            hidden_channels=c.attn_hidden_channels, num_heads=c.num_heads, alpha_channels=c.attn_alpha_channels,
+            value_channels=c.attn_value_channels, edge_channels=c.edge_channels,
+            num_radial_basis=c.num_radial_basis, grid_order=c.edge_grid_order,
+        )
+        block = dict(
+            ffn_hidden_channels=c.ffn_hidden_channels, activation=c.activation, ffn_grid_order=c.ffn_grid_order,
+            drop_path=c.drop_path, norm_eps=c.norm_eps, attention_dropout=c.attention_dropout,
+            projection_dropout=c.projection_dropout, **attention,
+        )
+        self.embedding = PointEmbedding(c.lmax, c.sphere_channels, position_scale=c.position_scale)
+        self.down = nn.ModuleList(
+            nn.ModuleList(TransformerBlock(c.lmax, c.mmax, c.sphere_channels, **block) for _ in range(n))
+            for n in c.blocks_down
+        )
+        self.up = nn.ModuleList(
+            nn.ModuleList(TransformerBlock(c.lmax, c.mmax, c.sphere_channels, **block) for _ in range(n))
+            for n in c.blocks_up
+        )
+        self.output_norm = EquivariantRMSNorm(c.lmax, c.sphere_channels, eps=c.norm_eps)
+        self.output = EquivariantGraphAttention(
+            c.lmax, c.mmax, c.sphere_channels, 1, activation=c.activation, **attention
+        )
+
+    # ------------------------------------------------------------------ graph
+    @torch.no_grad()
+    def build_graph(self, points: Tensor, batch: Tensor, num_segments: int) -> Graph:
+        """The levels and edge sets for centred ``points`` (see the module doc)."""
+        c = self.config
+        chunk = self.edge_chunk_size
+        positions, batches, samples = [points], [batch], [None]
+        for i in range(1, c.num_levels):
+            idx = farthest_point_sampling(positions[-1], ratio=c.fps_ratios[i], batch=batches[-1])
+            positions.append(positions[-1][idx])
+            batches.append(batches[-1][idx])
+            samples.append(idx)
+        within, down, up = [], [None], [None]
+        for i in range(c.num_levels):
+            p, b, r, k = positions[i], batches[i], c.radii[i], c.max_neighbors[i]
+            src, dst = radius_neighbors(p, p, r, k, b, b, loop=False)
+            src, dst = drop_degenerate(src, dst, p, p, r)
+            within.append(build_edge_set(src, dst, p, p, r, self.layout, chunk))
+            if i > 0:
+                q = positions[i - 1]
+                # One extra neighbour: the sample's own copy at distance 0 is dropped.
+                src, dst = radius_neighbors(p, q, r, k + 1, b, batches[i - 1], loop=True)
+                src, dst = drop_degenerate(src, dst, q, p, r)
+                src, dst = _keep_nearest(src, dst, p.shape[0], k)
+                d = build_edge_set(src, dst, q, p, r, self.layout, chunk)
+                down.append(d)
+                up.append(reverse_edges(d, p, q, r))
+        return Graph(positions, batches, samples, within, down, up, num_segments)
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, points: Tensor, normals: Tensor, batch: Tensor | None = None) -> Tensor:
+        """``(P, 3), (P, 3), (P,) -> (P, (lmax + 1) ** 2)``; see the module doc."""
+        if batch is None:
+            batch = torch.zeros(points.shape[0], dtype=torch.long, device=points.device)
+        num_segments = int(batch[-1]) + 1 if batch.numel() else 0
+        points = _segment_mean_centre(points, batch, num_segments)
+        graph = self.build_graph(points, batch, num_segments)
+        return self.forward_graph(graph, points, normals)
+
+    def forward_graph(self, graph: Graph, points: Tensor, normals: Tensor) -> Tensor:
+        """The network on a prebuilt :class:`Graph` (``points`` centred as when it was built)."""
+        c = self.config
+        top = c.num_levels - 1
+        s = graph.num_segments
+        h = self.embedding(points, normals)
+        skips = []
+        for i in range(c.num_levels):
+            blocks = list(self.down[i])
+            if i > 0:
+                h = blocks.pop(0)(h, h[graph.samples[i]], graph.down[i], graph.batches[i], s)
+            for blk in blocks:
+                h = blk(h, h, graph.within[i], graph.batches[i], s)
+            skips.append(h)
+        for i in range(top, -1, -1):
+            blocks = list(self.up[i])
+            if i < top:
+                h = blocks.pop(0)(h, skips[i], graph.up[i + 1], graph.batches[i], s)
+            for blk in blocks:
+                h = blk(h, h, graph.within[i], graph.batches[i], s)
+        n = self.output_norm(h)
+        return self.output(n, n, graph.within[0])[..., 0]
+
+    def set_edge_dtype(self, dtype: torch.dtype | None) -> "GraspQualityNet":
+        """Run the per-edge computation of every attention block in ``dtype`` (``None``: input dtype).
+
+        ``torch.bfloat16`` puts the edge matmuls on AMX/tensor cores; node features, norms,
+        the FFN, softmax and the sums over edges stay in the input dtype.
+        """
+        for m in self.modules():
+            if isinstance(m, EquivariantGraphAttention):
+                m.edge_dtype = dtype
+        return self
+
+    # ------------------------------------------------------------------ accounting
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def flops(self, graph: Graph) -> int:
+        """Forward matmul FLOPs on ``graph`` (counted analytically; see the notes)."""
+        c = self.config
+        top = c.num_levels - 1
+        n = [int(p.shape[0]) for p in graph.positions]
+        total = 0
+        for i in range(c.num_levels):
+            blocks = list(self.down[i])
+            if i > 0:
+                total += blocks.pop(0).flops(graph.down[i].num_edges, n[i])
+            total += sum(b.flops(graph.within[i].num_edges, n[i]) for b in blocks)
+        for i in range(top, -1, -1):
+            blocks = list(self.up[i])
+            if i < top:
+                total += blocks.pop(0).flops(graph.up[i + 1].num_edges, n[i])
+            total += sum(b.flops(graph.within[i].num_edges, n[i]) for b in blocks)
+        return total + self.output.flops(graph.within[0].num_edges, n[0])
+
+    def extra_repr(self) -> str:
+        c = self.config
+        return f"lmax={c.lmax}, mmax={c.mmax}, channels={c.sphere_channels}, levels={c.num_levels}"
+
+
+def _keep_nearest(src: Tensor, dst: Tensor, num_dst: int, k: int) -> tuple[Tensor, Tensor]:
+    """Keep the first ``k`` edges of each dst (edges sorted by dst, nearest first)."""
+    counts = torch.bincount(dst, minlength=num_dst)
+    starts = torch.cumsum(counts, 0) - counts
+    rank = torch.arange(dst.shape[0], device=dst.device) - starts[dst]
+    keep = rank < k
+    return src[keep], dst[keep]

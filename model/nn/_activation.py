@@ -1,0 +1,91 @@
+"""Pointwise activations on the sphere and the separable S^2 activation.
+
+Separable S^2 activation (EquiFormerV2): the ``l = 0`` output is ``SiLU`` of a separate
+invariant input (the gate scalars, ``(..., C)``); the ``l > 0`` outputs come from
+``from_grid(sigma(to_grid(x)))`` (:class:`S2Grid`): the function
+``f(u) = sum_lm x_lm Y_lm(u)`` is evaluated on the grid, passed through ``sigma``
+pointwise and projected back. ``x``: ``(..., n, C)`` in the layout of the grid (node:
+all ``(L+1)^2`` coefficients, global frame; edge: the kept ``|m| <= M`` coefficients,
+edge frame, m-major). Index 0 is ``(l, m) = (0, 0)`` in both layouts.
+
+``sigma``:
+- ``"quadratic"``: ``f / 2 + f^2 / 4`` (SiLU's Taylor series to second order). A
+  polynomial, so with the grid of :func:`exact_grid_shape` (order 2) the projection is
+  exact and the layer is exactly equivariant (float64 to rounding). The default.
+- ``"silu"``: as in EquiFormerV2. Not band-limited: equivariant only up to the grid's
+  aliasing error (order 2 grid: ~1e-1; see the tests for the measured figures).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ._grid import S2Grid
+
+__all__ = ["ACTIVATIONS", "grid_activation", "prescale", "prescaled_activation", "SeparableS2Activation", "SmoothLeakyReLU"]
+
+ACTIVATIONS = ("quadratic", "silu")
+
+
+def grid_activation(x: Tensor, kind: str) -> Tensor:
+    """``sigma`` of the module doc, pointwise."""
+    if kind == "quadratic":
+        return x * (0.5 + 0.25 * x)
+    if kind == "silu":
+        return F.silu(x)
+    raise ValueError(f"unknown grid activation {kind!r}; choose one of {ACTIVATIONS}")
+
+
+def prescale(kind: str) -> float:
+    """Factor folded into the matrix before ``sigma`` (see :func:`prescaled_activation`)."""
+    return 0.5 if kind == "quadratic" else 1.0
+
+
+def prescaled_activation(v: Tensor, kind: str) -> Tensor:
+    """``sigma(x)`` given ``v = prescale(kind) * x``: for ``quadratic``, ``x/2 + x^2/4 = v + v^2``
+    (one fused ``addcmul``); for ``silu``, ``silu(v)``."""
+    if kind == "quadratic":
+        return torch.addcmul(v, v, v)
+    return grid_activation(v, kind)
+
+
+class SmoothLeakyReLU(nn.Module):
+    """``((1 + a) / 2) x + ((1 - a) / 2) x (2 sigmoid(x) - 1)``, on invariant features."""
+
+    def __init__(self, negative_slope: float = 0.2) -> None:
+        super().__init__()
+        self.alpha = negative_slope
+
+    def forward(self, x: Tensor) -> Tensor:
+        a = self.alpha
+        return x * ((1 + a) / 2 + (1 - a) / 2 * (2 * torch.sigmoid(x) - 1))
+
+    def extra_repr(self) -> str:
+        return f"negative_slope={self.alpha}"
+
+
+class SeparableS2Activation(nn.Module):
+    """``(x (..., n, C), gates (..., C)) -> (..., n, C)``; see the module doc."""
+
+    def __init__(self, lmax: int, mmax: int, channels: int, *, activation: str, grid_order: int, edge: bool) -> None:
+        super().__init__()
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"unknown grid activation {activation!r}; choose one of {ACTIVATIONS}")
+        self.lmax, self.mmax, self.channels, self.activation = lmax, mmax, channels, activation
+        self.grid = S2Grid(lmax, mmax, grid_order, edge=edge)
+
+    def forward(self, x: Tensor, gates: Tensor) -> Tensor:
+        to_g, from_rest = self.prepared(x.dtype)
+        g = prescaled_activation(torch.matmul(to_g, x), self.activation)
+        rest = torch.matmul(from_rest, g)
+        return torch.cat([F.silu(gates).unsqueeze(-2), rest], dim=-2)
+
+    def prepared(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+        """``(prescale * to_grid, from_grid without the l = 0 row)`` in ``dtype``."""
+        to_g, from_g = self.grid.matrices(torch.float64 if dtype == torch.float64 else torch.float32)
+        return (to_g * prescale(self.activation)).to(dtype), from_g[1:].contiguous().to(dtype)
+
+    def extra_repr(self) -> str:
+        return f"lmax={self.lmax}, mmax={self.mmax}, channels={self.channels}, sigma={self.activation}"

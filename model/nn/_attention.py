@@ -1,0 +1,206 @@
+"""Equivariant graph attention (EquiFormerV2), computed edge chunk by edge chunk.
+
+Inputs: source node features ``(N_s, K, C)`` and target node features ``(N_d, K, C)``
+(global frame, l-major; the same tensor for a block within one level, different sets
+for the U-Net's down- and up-sampling blocks) and an :class:`EdgeSet`. For an edge
+``j -> i`` with frame ``D_e = D_kept(p_j - p_i)``:
+
+1. message input ``m_e = D_e [x_j | x_i]`` ``(kept, 2C)`` (edge frame, ``|m| <= mmax``);
+2. ``SO2Convolution`` #1 with radial weights ``RadialMLP(GaussianBasis(|v| / r))``, giving
+   hidden features ``(kept, H)`` and invariants: ``heads x alpha`` attention features and
+   ``H`` gate scalars;
+3. attention logits per head: ``a . SmoothLeakyReLU(LayerNorm(alpha features))`` (the
+   LayerNorm is EquiFormerV2's *attention re-normalisation*; it acts on invariants, so it
+   is equivariant by construction); softmax over the incoming edges of ``i``; dropout;
+4. values: separable S^2 activation (edge grid) of the hidden features, then
+   ``SO2Convolution`` #2 to ``heads x V`` channels, times the head's attention weight;
+5. back to the global frame with ``D_e^T`` ``(K, kept)`` and summed over edges into ``i``;
+6. per-degree linear ``heads V -> C_out`` and equivariant dropout.
+
+Every per-edge operation in steps 2-4 commutes with rotations about the edge axis,
+which is the only freedom left by the edge frame, so the layer is SO(3)-equivariant.
+Edges are processed in dst-aligned chunks (``EdgeSet.chunks``): the softmax of a target
+only involves its own edges, so chunks are exact, memory stays bounded and in cache.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ._activation import SeparableS2Activation, SmoothLeakyReLU, prescaled_activation
+from ._drop import EquivariantDropout
+from ._graph import EdgeSet
+from ._layout import EdgeLayout
+from ._linear import SO3Linear
+from ._radial import GaussianBasis, RadialMLP
+from ._so2_conv import SO2Convolution
+
+__all__ = ["EquivariantGraphAttention"]
+
+
+def _activation_(v: Tensor, kind: str) -> Tensor:
+    """In-place :func:`prescaled_activation` (inference only)."""
+    if kind == "quadratic":
+        return v.addcmul_(v, v)
+    return F.silu(v, inplace=True)
+
+
+class EquivariantGraphAttention(nn.Module):
+    """``(x_src (N_s, K, C), x_dst (N_d, K, C), edges) -> (N_d, K, C_out)``; see the module doc."""
+
+    def __init__(
+        self,
+        lmax: int,
+        mmax: int,
+        channels: int,
+        out_channels: int,
+        *,
+        hidden_channels: int,
+        num_heads: int,
+        alpha_channels: int,
+        value_channels: int,
+        edge_channels: int,
+        num_radial_basis: int,
+        activation: str,
+        grid_order: int,
+        attention_dropout: float = 0.0,
+        projection_dropout: float = 0.0,
+    ) -> None:
+        super().__init__()
+        self.layout = EdgeLayout(lmax, mmax)
+        self.lmax, self.mmax, self.channels, self.out_channels = lmax, mmax, channels, out_channels
+        self.hidden, self.heads, self.alpha_channels, self.value_channels = (
+            hidden_channels, num_heads, alpha_channels, value_channels,
+        )
+        c_in = 2 * channels
+        self.rbf = GaussianBasis(num_radial_basis)
+        self.radial = RadialMLP(num_radial_basis, edge_channels, self.layout.radial_size * c_in)
+        self.conv1 = SO2Convolution(
+            lmax, mmax, c_in, hidden_channels, extra_m0_channels=num_heads * alpha_channels + hidden_channels
+        )
+        self.alpha_norm = nn.LayerNorm(alpha_channels)
+        self.alpha_act = SmoothLeakyReLU(0.2)
+        self.alpha_dot = nn.Parameter(torch.randn(num_heads, alpha_channels) / alpha_channels**0.5)
+        self.attention_dropout = attention_dropout
+        self.activation = SeparableS2Activation(
+            lmax, mmax, hidden_channels, activation=activation, grid_order=grid_order, edge=True
+        )
+        self.conv2 = SO2Convolution(lmax, mmax, hidden_channels, num_heads * value_channels, bias=False)
+        self.proj = SO3Linear(lmax, num_heads * value_channels, out_channels)
+        self.proj_dropout = EquivariantDropout(projection_dropout)
+        # Column map of the radial MLP's last layer onto the kept layout: +m and -m share weights.
+        radial_pos = []
+        for l, m in zip(self.layout.kept_l, self.layout.kept_m):
+            am = abs(m)
+            radial_pos.append(sum(self.layout.degrees(k) for k in range(am)) + (l - am))
+        cols = torch.tensor(radial_pos)[:, None] * c_in + torch.arange(c_in)[None, :]
+        self.register_buffer("radial_columns", cols.flatten(), persistent=False)
+        #: dtype of the per-edge computation (``None``: the input's). ``torch.bfloat16`` runs the
+        #: edge matmuls on AMX; softmax and the sum over edges stay in the input dtype.
+        self.edge_dtype: torch.dtype | None = None
+
+    def _prepare(self, dtype: torch.dtype) -> dict:
+        """Weights cast (and fused) once per forward, reused by every edge chunk."""
+        net = self.radial.net
+        last = net[-1]
+        act_to, act_from = self.activation.prepared(dtype)
+        act_from = torch.cat([act_from.new_zeros(1, act_from.shape[1]), act_from], 0)
+        return {
+            "l1": (net[0].weight.to(dtype), net[0].bias.to(dtype)),
+            "n1": (net[1].weight.to(dtype), net[1].bias.to(dtype)),
+            "l2": (net[3].weight.to(dtype), net[3].bias.to(dtype)),
+            "n2": (net[4].weight.to(dtype), net[4].bias.to(dtype)),
+            # last radial layer with columns repeated onto the kept layout (+m, -m share)
+            "l3": (last.weight.index_select(0, self.radial_columns).to(dtype),
+                   last.bias.index_select(0, self.radial_columns).to(dtype)),
+            "w1": self.conv1.fused_weights(dtype),
+            "w2": self.conv2.fused_weights(dtype),
+            "alpha_norm": (self.alpha_norm.weight.to(dtype), self.alpha_norm.bias.to(dtype)),
+            "alpha_dot": self.alpha_dot.to(dtype),
+            "grid": (act_to, act_from),
+        }
+
+    def _radial_weights(self, rbf: Tensor, prep: dict) -> Tensor:
+        h = F.linear(rbf, *prep["l1"])
+        h = F.silu(F.layer_norm(h, (h.shape[-1],), *prep["n1"], eps=self.radial.net[1].eps))
+        h = F.linear(h, *prep["l2"])
+        h = F.silu(F.layer_norm(h, (h.shape[-1],), *prep["n2"], eps=self.radial.net[4].eps))
+        return F.linear(h, *prep["l3"])
+
+    def forward(self, x_src: Tensor, x_dst: Tensor, edges: EdgeSet) -> Tensor:
+        out_dtype = x_dst.dtype
+        dtype = self.edge_dtype or out_dtype
+        n_dst, k = x_dst.shape[0], x_dst.shape[1]
+        hv = self.heads * self.value_channels
+        same = x_src is x_dst
+        x_dst = x_dst.to(dtype)
+        x_src = x_dst if same else x_src.to(dtype)
+        prep = self._prepare(dtype)
+        wigner = edges.wigner_for(dtype)
+        rbf = edges.cached(("rbf", self.rbf.num_basis, dtype), lambda: self.rbf(edges.length).to(dtype))
+        pieces = [
+            self._chunk(x_src, x_dst, edges, wigner, rbf, e0, e1, d0, d1, prep, out_dtype)
+            for e0, e1, d0, d1 in edges.chunks
+        ]
+        agg = torch.cat(pieces, 0) if pieces else x_dst.new_zeros(0, k, hv, dtype=out_dtype)  # chunks tile 0..N_d
+        return self.proj_dropout(self.proj(agg))
+
+    def _chunk(self, x_src, x_dst, edges, wigner, rbf, e0, e1, d0, d1, prep, out_dtype) -> Tensor:
+        src = edges.src[e0:e1]
+        dst_local = edges.dst[e0:e1] - d0
+        d = wigner[e0:e1]  # (E, kept, K)
+        e = src.shape[0]
+        # 1. gather, rotate into the edge frame (kept orders only).
+        msg = torch.cat([x_src.index_select(0, src), x_dst[d0:d1].index_select(0, dst_local)], dim=-1)
+        msg = torch.bmm(d, msg)  # (E, kept, 2C)
+        # 2. SO(2) convolution with radial weights.
+        rad = self._radial_weights(rbf[e0:e1], prep).view(e, self.layout.num_kept, -1)
+        hidden, extra = self.conv1(msg, rad, prep["w1"])
+        alpha = extra[:, : self.heads * self.alpha_channels].reshape(e, self.heads, self.alpha_channels)
+        gates = extra[:, self.heads * self.alpha_channels :]
+        # 3. attention weights: softmax over each target's incoming edges (in float32 or better).
+        alpha = F.layer_norm(alpha, (self.alpha_channels,), *prep["alpha_norm"], eps=self.alpha_norm.eps)
+        logits = (self.alpha_act(alpha) * prep["alpha_dot"]).sum(-1)  # (E, heads)
+        if logits.dtype not in (torch.float32, torch.float64):
+            logits = logits.float()
+        n = d1 - d0
+        idx = dst_local[:, None].expand(-1, self.heads)
+        peak = logits.new_full((n, self.heads), float("-inf")).scatter_reduce(0, idx, logits, "amax", include_self=True)
+        w = torch.exp(logits - peak.index_select(0, dst_local))
+        denom = logits.new_zeros(n, self.heads).index_add(0, dst_local, w)
+        att = (w / denom.index_select(0, dst_local)).to(msg.dtype)
+        att = F.dropout(att, self.attention_dropout, self.training)
+        # 4. values: separable S^2 activation on the edge grid, second SO(2) convolution.
+        to_g, from_g = prep["grid"]
+        g = torch.matmul(to_g, hidden)
+        grad = torch.is_grad_enabled()
+        g = prescaled_activation(g, self.activation.activation) if grad else _activation_(g, self.activation.activation)
+        act = torch.matmul(from_g, g)  # row 0 (l = 0) is replaced by the gate path
+        act[:, 0] = F.silu(gates)
+        value, _ = self.conv2(act, None, prep["w2"])  # (E, kept, heads V)
+        value = value.view(e, value.shape[1], self.heads, self.value_channels)
+        value = (value * att[:, None, :, None] if grad else value.mul_(att[:, None, :, None])).flatten(2)
+        # 5. back to the global frame and sum into the targets (accumulated in the output dtype).
+        out = torch.bmm(d.transpose(1, 2), value).to(out_dtype)  # (E, K, heads V)
+        return out.new_zeros(n, out.shape[1], out.shape[2]).index_add_(0, dst_local, out)
+
+    def flops(self, num_edges: int, num_dst: int) -> int:
+        """Matmul FLOPs of one forward (radial MLP, rotations, SO(2) convs, grid maps, projection)."""
+        lay = self.layout
+        c_in = 2 * self.channels
+        hv = self.heads * self.value_channels
+        grid = self.activation.grid
+        f = self.radial.flops(num_edges)
+        f += num_edges * (lay.rotation_flops(c_in) + lay.rotation_flops(hv))
+        f += self.conv1.flops(num_edges) + self.conv2.flops(num_edges)
+        f += num_edges * 2 * 2 * grid.num_points * lay.num_kept * self.hidden
+        f += self.proj.flops(num_dst)
+        return f
+
+    def extra_repr(self) -> str:
+        return (
+            f"lmax={self.lmax}, mmax={self.mmax}, channels={self.channels}, out_channels={self.out_channels}, "
+            f"hidden={self.hidden}, heads={self.heads}, alpha={self.alpha_channels}, value={self.value_channels}"
+        )

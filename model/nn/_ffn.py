@@ -1,0 +1,66 @@
+"""Grid-MLP feed-forward (EquiFormerV2's FFN), node features in the global frame.
+
+``(N, K, C) -> (N, K, C)``:
+
+    y  = SO3Linear(C -> H)(x)                       (per-degree mixing)
+    g  = sigma(W sigma(to_grid(y)))                 (pointwise MLP on the node sphere grid)
+    z  = from_grid(g);   z_0 = SiLU(Linear(x_0))    (l = 0 replaced by a scalar path)
+    out = SO3Linear(H -> C)(z)
+
+EquiFormerV2's grid MLP is ``Linear, SiLU, Linear, SiLU, Linear`` on the grid; its first
+and last linear maps commute with ``to_grid``/``from_grid`` (they mix channels, the grid
+maps mix coefficients), so they are folded into the two ``SO3Linear`` layers here: the
+same function class with one grid matmul instead of three. The grid is exact for the
+degree-4 integrand of two quadratic ``sigma`` (order 4, :class:`S2Grid`), so the layer is
+exactly equivariant with ``sigma = quadratic``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ._activation import prescale, prescaled_activation
+from ._grid import S2Grid
+from ._linear import SO3Linear
+
+__all__ = ["GridFeedForward"]
+
+
+class GridFeedForward(nn.Module):
+    """See the module doc."""
+
+    def __init__(self, lmax: int, channels: int, hidden_channels: int, *, activation: str, grid_order: int) -> None:
+        super().__init__()
+        self.lmax, self.channels, self.hidden, self.activation = lmax, channels, hidden_channels, activation
+        self.linear_in = SO3Linear(lmax, channels, hidden_channels)
+        self.scalar = nn.Linear(channels, hidden_channels)
+        bound = 1.0 / math.sqrt(hidden_channels)
+        self.grid_weight = nn.Parameter(torch.empty(hidden_channels, hidden_channels).uniform_(-bound, bound))
+        self.linear_out = SO3Linear(lmax, hidden_channels, channels)
+        self.grid = S2Grid(lmax, lmax, grid_order, edge=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        to_g, from_g = self.grid.matrices(torch.float64 if x.dtype == torch.float64 else torch.float32)
+        a = prescale(self.activation)
+        y = self.linear_in(x)
+        g = prescaled_activation(torch.matmul((to_g * a).to(x.dtype), y), self.activation)
+        g = prescaled_activation(g @ (self.grid_weight * a).to(x.dtype), self.activation)
+        rest = torch.matmul(from_g[1:].to(x.dtype), g)
+        z = torch.cat([F.silu(self.scalar(x[..., 0, :])).unsqueeze(-2), rest], dim=-2)
+        return self.linear_out(z)
+
+    def flops(self, rows: int) -> int:
+        k = (self.lmax + 1) ** 2
+        g = self.grid.num_points
+        h = self.hidden
+        return (
+            self.linear_in.flops(rows) + self.linear_out.flops(rows)
+            + 2 * rows * (g * k * h + g * h * h + (k - 1) * g * h + self.channels * h)
+        )
+
+    def extra_repr(self) -> str:
+        return f"lmax={self.lmax}, channels={self.channels}, hidden={self.hidden}, sigma={self.activation}"

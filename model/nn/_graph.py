@@ -1,0 +1,114 @@
+"""Edge sets of the U-Net: indices, edge-frame Wigner rows, scaled lengths, dst chunks.
+
+An :class:`EdgeSet` holds directed edges ``src -> dst`` from a source node set (``N_s``
+nodes) to a target node set (``N_d``), **sorted by dst**. For each edge: the vector
+``v = p_src - p_dst`` (global frame, metres), its length divided by the level radius
+(``(E,)``, in ``[0, 1]`` for radius graphs), and ``D_kept(v)`` ``(E, kept, K)``
+(:func:`edge_wigner`). Zero-length edges (a point and its own copy on another level,
+duplicate points) have no frame and are never built (:func:`drop_degenerate`).
+
+``chunks``: ``(e0, e1, d0, d1)`` ranges that split the edges at dst boundaries into
+pieces of about ``chunk_size`` edges. Attention normalises over each dst's incoming
+edges, so every chunk is computed independently: peak memory is one chunk's working set
+and it stays in cache. ``chunks`` depends only on the indices, so results do not depend
+on the chunk size beyond summation order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from ._layout import EdgeLayout, edge_wigner
+
+__all__ = ["EdgeSet", "build_edge_set", "drop_degenerate", "reverse_edges"]
+
+#: Edges shorter than this fraction of the level radius count as zero-length.
+DEGENERATE_FRACTION = 1e-6
+
+
+@dataclass
+class EdgeSet:
+    """See the module doc. ``wigner`` is computed on first use (``wigner_for``)."""
+
+    src: Tensor
+    dst: Tensor
+    num_src: int
+    num_dst: int
+    vectors: Tensor
+    length: Tensor
+    layout: EdgeLayout
+    chunk_size: int
+    _wigner: dict = field(default_factory=dict, repr=False)
+    _chunks: list | None = field(default=None, repr=False)
+
+    @property
+    def num_edges(self) -> int:
+        return int(self.src.shape[0])
+
+    def wigner_for(self, dtype: torch.dtype) -> Tensor:
+        """``D_kept`` ``(E, kept, K)`` in ``dtype`` (computed once in the vectors' dtype)."""
+        if dtype not in self._wigner:
+            base = self._wigner.get(self.vectors.dtype)
+            if base is None:
+                base = edge_wigner(self.vectors, self.layout) if self.num_edges else self.vectors.new_zeros(
+                    0, self.layout.num_kept, self.layout.num_coefficients
+                )
+                self._wigner[self.vectors.dtype] = base
+            if dtype != self.vectors.dtype:
+                self._wigner[dtype] = base.to(dtype)
+        return self._wigner[dtype]
+
+    def cached(self, key: tuple, make) -> Tensor:
+        """Per-edge data shared by the blocks that use this edge set (e.g. the radial basis)."""
+        if key not in self._wigner:
+            self._wigner[key] = make()
+        return self._wigner[key]
+
+    @property
+    def chunks(self) -> list[tuple[int, int, int, int]]:
+        if self._chunks is None:
+            self._chunks = _plan_chunks(self.dst, self.num_dst, self.chunk_size)
+        return self._chunks
+
+
+def _plan_chunks(dst: Tensor, num_dst: int, chunk_size: int) -> list[tuple[int, int, int, int]]:
+    if num_dst == 0:
+        return []
+    counts = torch.bincount(dst, minlength=num_dst)
+    offsets = torch.zeros(num_dst + 1, dtype=torch.long, device=dst.device)
+    offsets[1:] = torch.cumsum(counts, 0)
+    cid = offsets[:-1] // max(1, chunk_size)
+    starts = torch.nonzero(torch.diff(cid, prepend=cid[:1] - 1)).flatten().tolist()
+    bounds = starts + [num_dst]
+    off = offsets.tolist()
+    return [(off[a], off[b], a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+def drop_degenerate(src: Tensor, dst: Tensor, pos_src: Tensor, pos_dst: Tensor, radius: float) -> tuple[Tensor, Tensor]:
+    """Remove edges of (near) zero length; keeps the order of the rest."""
+    v = pos_src[src] - pos_dst[dst]
+    keep = v.norm(dim=-1) > DEGENERATE_FRACTION * radius
+    return src[keep], dst[keep]
+
+
+def build_edge_set(
+    src: Tensor, dst: Tensor, pos_src: Tensor, pos_dst: Tensor, radius: float, layout: EdgeLayout, chunk_size: int
+) -> EdgeSet:
+    """An :class:`EdgeSet` from dst-sorted, non-degenerate ``src``/``dst`` indices."""
+    vectors = pos_src[src] - pos_dst[dst]
+    return EdgeSet(
+        src=src, dst=dst, num_src=int(pos_src.shape[0]), num_dst=int(pos_dst.shape[0]),
+        vectors=vectors, length=vectors.norm(dim=-1) / radius, layout=layout, chunk_size=chunk_size,
+    )
+
+
+def reverse_edges(edges: EdgeSet, pos_src: Tensor, pos_dst: Tensor, radius: float) -> EdgeSet:
+    """The same edges with source and target swapped (re-sorted by the new dst).
+
+    ``pos_src``/``pos_dst`` are the positions of the *new* source/target sets.
+    """
+    order = torch.sort(edges.src, stable=True).indices
+    return build_edge_set(edges.dst[order], edges.src[order], pos_src, pos_dst, radius, edges.layout, edges.chunk_size)

@@ -1,0 +1,99 @@
+"""The SO(2) (eSCN) convolution: an SO(2)-equivariant linear map in the edge frame.
+
+Input ``x`` ``(E, kept, C_in)``: edge features already rotated into each edge's frame
+(edge direction on +z), kept orders ``|m| <= mmax``, m-major layout of
+:class:`EdgeLayout`. Under a rotation about z by ``a``, the pair ``(x_{+m}, x_{-m})`` of
+every degree turns by ``m a``: it behaves as the complex number ``x_{+m} + i x_{-m}``
+times ``e^{i m a}``. The most general linear map that commutes with this is, per
+``m``, a complex matrix ``W_m = W_r + i W_i`` mixing all ``(l, c)`` with ``l >= m``:
+
+    m = 0:  y_0 = x_0 W_0 + b                     (real, any shape; also emits extra invariants)
+    m > 0:  [y_+, y_-] = [x_+, x_-] [[W_r, W_i], [-W_i, W_r]]
+
+Each ``m`` is one dense matmul over a contiguous slice (``x[:, a:b].reshape(E, -1)`` is a
+strided view, no copy); the ``2 x 2`` real block form fuses the four real products into
+one call. Optional per-edge radial weights ``(E, kept, C_in)`` (equal for ``+m`` and ``-m``,
+see :class:`EdgeRotation`) multiply ``x`` first. Output: ``(E, kept, C_out)`` and the extra
+``m = 0`` invariants ``(E, extra)``.
+
+Cost per edge: ``2 (L+1) C_in ((L+1) C_out + extra) + sum_{m>0} 8 (L+1-m)^2 C_in C_out``
+FLOPs, against ``2 kept^2 C_in C_out`` for a dense map on the kept coefficients.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from ._layout import EdgeLayout
+
+__all__ = ["SO2Convolution"]
+
+
+class SO2Convolution(nn.Module):
+    """See the module doc."""
+
+    def __init__(
+        self, lmax: int, mmax: int, in_channels: int, out_channels: int, *, extra_m0_channels: int = 0, bias: bool = True
+    ) -> None:
+        super().__init__()
+        self.layout = EdgeLayout(lmax, mmax)
+        self.lmax, self.mmax = lmax, mmax
+        self.in_channels, self.out_channels, self.extra = in_channels, out_channels, extra_m0_channels
+        n0 = lmax + 1
+        b0 = 1.0 / math.sqrt(n0 * in_channels)
+        self.weight_m0 = nn.Parameter(torch.empty(n0 * in_channels, n0 * out_channels + extra_m0_channels).uniform_(-b0, b0))
+        self.bias_m0 = nn.Parameter(torch.zeros(n0 * out_channels + extra_m0_channels)) if bias else None
+        self.weight_real = nn.ParameterList()
+        self.weight_imag = nn.ParameterList()
+        for m in range(1, mmax + 1):
+            n = self.layout.degrees(m)
+            bm = 1.0 / math.sqrt(2 * n * in_channels)
+            self.weight_real.append(nn.Parameter(torch.empty(n * in_channels, n * out_channels).uniform_(-bm, bm)))
+            self.weight_imag.append(nn.Parameter(torch.empty(n * in_channels, n * out_channels).uniform_(-bm, bm)))
+
+    def fused_weights(self, dtype: torch.dtype) -> list[Tensor]:
+        """Per-``m`` matmul operands (built once per forward, reused over edge chunks)."""
+        out = [self.weight_m0.to(dtype)]
+        for wr, wi in zip(self.weight_real, self.weight_imag):
+            wr, wi = wr.to(dtype), wi.to(dtype)
+            out.append(torch.cat([torch.cat([wr, wi], 1), torch.cat([-wi, wr], 1)], 0))
+        return out
+
+    def forward(self, x: Tensor, radial: Tensor | None = None, weights: list[Tensor] | None = None) -> tuple[Tensor, Tensor]:
+        """``(E, kept, C_in)[, (E, kept, C_in)] -> ((E, kept, C_out), (E, extra))``."""
+        if weights is None:
+            weights = self.fused_weights(x.dtype)
+        if radial is not None:
+            x = x * radial if torch.is_grad_enabled() else x.mul_(radial)
+        e = x.shape[0]
+        offs = self.layout.block_offsets
+        n0 = self.lmax + 1
+        c_out = self.out_channels
+        x0 = x[:, : offs[1]].reshape(e, -1)
+        if self.bias_m0 is not None:
+            y0 = torch.addmm(self.bias_m0.to(x.dtype), x0, weights[0])
+        else:
+            y0 = x0 @ weights[0]
+        blocks = [y0[:, : n0 * c_out].reshape(e, n0, c_out)]
+        for i, w in enumerate(weights[1:], start=1):
+            blocks.append((x[:, offs[i] : offs[i + 1]].reshape(e, -1) @ w).reshape(e, -1, c_out))
+        y = torch.cat(blocks, dim=1) if len(blocks) > 1 else blocks[0]
+        return y, y0[:, n0 * c_out :]
+
+    def flops(self, edges: int) -> int:
+        """Matmul FLOPs of one forward over ``edges`` edges (structured, as computed)."""
+        n0 = self.lmax + 1
+        f = 2 * n0 * self.in_channels * (n0 * self.out_channels + self.extra)
+        for m in range(1, self.mmax + 1):
+            n = self.layout.degrees(m)
+            f += 8 * n * n * self.in_channels * self.out_channels
+        return edges * f
+
+    def extra_repr(self) -> str:
+        return (
+            f"lmax={self.lmax}, mmax={self.mmax}, in_channels={self.in_channels}, "
+            f"out_channels={self.out_channels}, extra_m0_channels={self.extra}"
+        )

@@ -1,0 +1,104 @@
+"""The detection pipeline's stages, with a stand-in network isolating the pipeline."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
+from orbitgrasp.model.detection import DetectionConfig, Detector, rotation_nms
+from orbitgrasp.model.errors import EmptyCloudError, NonFiniteError
+from orbitgrasp.model.so3 import spherical_harmonics
+
+
+class TopDownPreference(torch.nn.Module):
+    """Stand-in network: every point's quality function peaks at the straight-down approach.
+
+    ``f(u) = 4 pi / (L+1)^2 * sum_lm Y_lm(-z) Y_lm(u) - 1`` is a zonal bump around ``-z``
+    (rotation-invariant in form, so the pipeline sees a well-defined optimum).
+    """
+
+    def __init__(self, lmax: int = 3) -> None:
+        super().__init__()
+        self.lmax = lmax
+        self.dummy = torch.nn.Parameter(torch.zeros(()))
+
+    def forward(self, points, normals, batch):
+        down = torch.tensor([0.0, 0.0, -1.0], dtype=points.dtype)
+        c = spherical_harmonics(down, self.lmax) * (4 * np.pi / (self.lmax + 1) ** 2) * 4.0
+        out = c.expand(points.shape[0], -1).clone()
+        out[:, 0] -= 2.0 * np.sqrt(4 * np.pi)  # shift so only near-vertical approaches pass 0.5
+        return out
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return synthetic_depth_scene(seed=3)
+
+
+@pytest.fixture(scope="module")
+def detector():
+    from orbitgrasp.model.cloud import PreprocessConfig
+
+    return Detector(TopDownPreference(), preprocess_config=PreprocessConfig.benchmark())
+
+
+def test_grasps_are_ranked_valid_poses(detector, scene):
+    config = DetectionConfig(table_height=scene.table_height, top_k=25, min_quality=0.5)
+    det = detector.detect(scene.points, camera_position=scene.camera_position, config=config, num_centers=5)
+    g = det.grasps
+    assert 0 < len(g) <= 25
+    assert np.all(np.diff(g.qualities) <= 1e-12) and np.all(g.qualities >= 0.5)
+    assert np.allclose(np.linalg.det(g.rotations), 1.0, atol=1e-6)
+    assert np.allclose(g.rotations[:, :, 1], g.normals, atol=1e-5)  # y = closing = normal
+    assert np.allclose(np.einsum("gi,gi->g", g.rotations[:, :, 2], g.normals), 0.0, atol=1e-5)
+    # Preferred top-down: the best approaches point mostly downwards.
+    assert np.mean(g.rotations[:, 2, 2] < -0.5) > 0.8
+    # Poses and quaternions agree.
+    q = g.quaternions_xyzw
+    x, y, z, w = q.T
+    r00 = 1 - 2 * (y * y + z * z)
+    assert np.allclose(r00, g.rotations[:, 0, 0], atol=1e-6)
+    assert np.allclose(g.poses[:, :3, 3], g.positions)
+    # The near finger stays clear of the contact, the TCP inside the object side.
+    assert np.all(g.positions[:, 2] >= scene.table_height - 1e-9)
+    assert set(det.timing) == {"preprocess", "inference", "postprocess"}
+    assert det.stats.input == len(scene.points)
+
+
+def test_filters_change_the_answer_as_documented(detector, scene):
+    base = DetectionConfig(table_height=scene.table_height, min_quality=0.0, nms_translation=0.0)
+    det = detector.detect(scene.points, camera_position=scene.camera_position, config=base, num_centers=10)
+    strict = DetectionConfig(table_height=scene.table_height, min_quality=0.0, nms_translation=0.0,
+                             max_approach_angle_deg=20.0)
+    det2 = detector.detect(scene.points, camera_position=scene.camera_position, config=strict, num_centers=10)
+    angle = np.degrees(np.arccos(np.clip(-det2.grasps.rotations[:, 2, 2], -1, 1)))
+    assert len(det2.grasps) <= len(det.grasps) and np.all(angle <= 20.0 + 1e-6)
+    nms = DetectionConfig(table_height=scene.table_height, min_quality=0.0, nms_translation=0.02)
+    det3 = detector.detect(scene.points, camera_position=scene.camera_position, config=nms, num_centers=10)
+    assert len(det3.grasps) < len(det.grasps)
+    with_coeffs = detector.detect(scene.points, camera_position=scene.camera_position, config=base, num_centers=10,
+                                  return_coefficients=True)
+    predicted = ~np.isnan(with_coeffs.point_quality)
+    assert predicted.any() and np.all(np.isnan(with_coeffs.coefficients[~predicted]))
+    assert np.all(np.isfinite(with_coeffs.coefficients[predicted]))
+
+
+def test_nms_keeps_the_best_of_duplicates_and_treats_the_half_turn_as_equal():
+    r = torch.eye(3, dtype=torch.float64)
+    half_turn = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))
+    positions = torch.tensor([[0, 0, 0], [0.001, 0, 0], [0.1, 0, 0], [0.0, 0.002, 0]], dtype=torch.float64)
+    rotations = torch.stack([r, r, r, half_turn])
+    assert rotation_nms(positions, rotations, 0.01, 30.0).tolist() == [0, 2]
+    assert rotation_nms(positions, rotations, 0.0, 30.0).tolist() == [0, 1, 2, 3]
+
+
+def test_bad_clouds_raise_typed_errors(detector):
+    with pytest.raises(NonFiniteError) as e:
+        detector.detect(np.array([[0.1, 0.1, np.nan]] * 50, dtype=np.float32))
+    assert e.value.field == "points" and e.value.count == 50
+    with pytest.raises(EmptyCloudError):
+        detector.detect(np.zeros((0, 3), dtype=np.float32))
+    with pytest.raises(ValueError):
+        DetectionConfig(min_quality=1.5)
