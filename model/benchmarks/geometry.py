@@ -202,10 +202,12 @@ def run(repeats: int = 7, device: str = "cpu") -> list[Row]:
 
 
 def _format(rows: list[Row], header: str) -> str:
-    lines = [header, f"{'op':<28} {'size':<44} {'median ms':>10} {'min ms':>9}  throughput"]
+    wo = max(len("op"), *(len(r.op) for r in rows))
+    ws = max(len("size"), *(len(r.size) for r in rows))
+    lines = [header, f"{'op':<{wo}} {'size':<{ws}} {'median ms':>10} {'min ms':>9}  throughput"]
     for r in rows:
         tp = "" if r.throughput is None else f"{r.throughput:,.0f} {r.unit}"
-        lines.append(f"{r.op:<28} {r.size:<44} {r.median_ms:>10.2f} {r.min_ms:>9.2f}  {tp}")
+        lines.append(f"{r.op:<{wo}} {r.size:<{ws}} {r.median_ms:>10.2f} {r.min_ms:>9.2f}  {tp}")
     return "\n".join(lines)
 
 
