@@ -37,6 +37,7 @@ from .nn import (
     EdgeSet,
     EquivariantGraphAttention,
     EquivariantRMSNorm,
+    GridFeedForward,
     PointEmbedding,
     TransformerBlock,
     build_edge_set,
@@ -47,7 +48,7 @@ from .nn import (
 __all__ = ["GraspQualityNet", "Graph", "DEFAULT_EDGE_CHUNK", "configure_cpu_allocator"]
 
 #: Edges per chunk of the attention (a run-time knob: results do not depend on it).
-DEFAULT_EDGE_CHUNK = 2048
+DEFAULT_EDGE_CHUNK = 4096
 
 
 @dataclass
@@ -204,12 +205,15 @@ class GraspQualityNet(nn.Module):
     def set_edge_dtype(self, dtype: torch.dtype | None) -> "GraspQualityNet":
         """Run the per-edge computation of every attention block in ``dtype`` (``None``: input dtype).
 
-        ``torch.bfloat16`` puts the edge matmuls on AMX/tensor cores; node features, norms,
-        the FFN, softmax and the sums over edges stay in the input dtype.
+        ``torch.bfloat16`` puts the edge matmuls and the FFN's sphere-grid part on
+        AMX/tensor cores; node features, norms, the residual stream, softmax and the sums
+        over edges stay in the input dtype.
         """
         for m in self.modules():
             if isinstance(m, EquivariantGraphAttention):
                 m.edge_dtype = dtype
+            elif isinstance(m, GridFeedForward):
+                m.grid_dtype = dtype
         return self
 
     # ------------------------------------------------------------------ accounting

@@ -7,6 +7,7 @@ load the simulator and ``--help`` is instant.
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -20,6 +21,16 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bench(argv: list[str]) -> int:
+    from orbitgrasp.model.benchmarks.network import main as bench_main
+
+    return bench_main(argv)
+
+
+#: Subcommands that own their whole argument list (their parsers live with their code).
+_DELEGATED = {"bench": _bench}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="orbitgrasp", description="OrbitGrasp grasp detection")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -31,9 +42,14 @@ def build_parser() -> argparse.ArgumentParser:
                        help="weights (.safetensors); default: the bundled model")
     serve.add_argument("--device", choices=["cpu", "cuda"], default=None)
     serve.set_defaults(run=_serve)
+
+    sub.add_parser("bench", help="time the network's presets (orbitgrasp bench --help for options)")
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in _DELEGATED:
+        return int(_DELEGATED[argv[0]](argv[1:]) or 0)
     args = build_parser().parse_args(argv)
     return int(args.run(args) or 0)

@@ -212,12 +212,13 @@ def so2_component(preset: str, points: int, *, device: str, dtype: str, repeat: 
         x = torch.randn(points, cfg.num_coefficients, cfg.sphere_channels, device=dev, dtype=cd)
         prep = att._prepare(cd)
         wig = edges.wigner_for(cd)
-        rbf = edges.cached(("rbf", att.rbf.num_basis, cd), lambda: att.rbf(edges.length).to(cd))
+        pad = edges.padded
+        rbf = att.rbf(pad.length).to(cd)
         lay: EdgeLayout = att.layout
 
         def ours():
-            for e0, e1, d0, d1 in edges.chunks:
-                src, dst = edges.src[e0:e1], edges.dst[e0:e1]
+            for e0, e1, d0, d1 in pad.chunks:
+                src, dst = pad.src[e0:e1], pad.dst_local[e0:e1].clamp_max(d1 - d0 - 1) + d0
                 msg = torch.bmm(wig[e0:e1], torch.cat([x.index_select(0, src), x.index_select(0, dst)], -1))
                 rad = att._radial_weights(rbf[e0:e1], prep).view(e1 - e0, lay.num_kept, -1)
                 att.conv1(msg, rad, prep["w1"])
@@ -225,7 +226,7 @@ def so2_component(preset: str, points: int, *, device: str, dtype: str, repeat: 
         full = wigner_D(edge_frames(edges.vectors), cfg.lmax).to(cd)
         conv = att.conv1
         kept = torch.tensor(lay.kept_index, device=dev)
-        rad_full = att._radial_weights(rbf, prep).view(-1, lay.num_kept, 2 * cfg.sphere_channels)
+        rad_full = att._radial_weights(att.rbf(edges.length).to(cd), prep).view(-1, lay.num_kept, 2 * cfg.sphere_channels)
         w0 = conv.weight_m0.to(cd)
         wr = [w.to(cd) for w in conv.weight_real]
         wi = [w.to(cd) for w in conv.weight_imag]

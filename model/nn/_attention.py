@@ -138,22 +138,24 @@ class EquivariantGraphAttention(nn.Module):
         x_dst = x_dst.to(dtype)
         x_src = x_dst if same else x_src.to(dtype)
         prep = self._prepare(dtype)
+        pad = edges.padded
         wigner = edges.wigner_for(dtype)
-        rbf = edges.cached(("rbf", self.rbf.num_basis, dtype), lambda: self.rbf(edges.length).to(dtype))
+        rbf = edges.cached(("rbf", self.rbf.num_basis, dtype), lambda: self.rbf(pad.length).to(dtype))
         pieces = [
-            self._chunk(x_src, x_dst, edges, wigner, rbf, e0, e1, d0, d1, prep, out_dtype)
-            for e0, e1, d0, d1 in edges.chunks
+            self._chunk(x_src, x_dst, pad, wigner, rbf, e0, e1, d0, d1, prep, out_dtype)
+            for e0, e1, d0, d1 in pad.chunks
         ]
         agg = torch.cat(pieces, 0) if pieces else x_dst.new_zeros(0, k, hv, dtype=out_dtype)  # chunks tile 0..N_d
         return self.proj_dropout(self.proj(agg))
 
-    def _chunk(self, x_src, x_dst, edges, wigner, rbf, e0, e1, d0, d1, prep, out_dtype) -> Tensor:
-        src = edges.src[e0:e1]
-        dst_local = edges.dst[e0:e1] - d0
+    def _chunk(self, x_src, x_dst, pad, wigner, rbf, e0, e1, d0, d1, prep, out_dtype) -> Tensor:
+        """One chunk of padded edges; targets ``d0:d1`` plus the dummy row ``d1 - d0`` (dropped)."""
+        src = pad.src[e0:e1]
+        dst_local = pad.dst_local[e0:e1]
         d = wigner[e0:e1]  # (E, kept, K)
         e = src.shape[0]
         # 1. gather, rotate into the edge frame (kept orders only).
-        msg = torch.cat([x_src.index_select(0, src), x_dst[d0:d1].index_select(0, dst_local)], dim=-1)
+        msg = torch.cat([x_src.index_select(0, src), x_dst.index_select(0, dst_local.clamp_max(d1 - d0 - 1) + d0)], dim=-1)
         msg = torch.bmm(d, msg)  # (E, kept, 2C)
         # 2. SO(2) convolution with radial weights.
         rad = self._radial_weights(rbf[e0:e1], prep).view(e, self.layout.num_kept, -1)
@@ -165,7 +167,7 @@ class EquivariantGraphAttention(nn.Module):
         logits = (self.alpha_act(alpha) * prep["alpha_dot"]).sum(-1)  # (E, heads)
         if logits.dtype not in (torch.float32, torch.float64):
             logits = logits.float()
-        n = d1 - d0
+        n = d1 - d0 + 1  # with the dummy target of the padding
         idx = dst_local[:, None].expand(-1, self.heads)
         peak = logits.new_full((n, self.heads), float("-inf")).scatter_reduce(0, idx, logits, "amax", include_self=True)
         w = torch.exp(logits - peak.index_select(0, dst_local))
@@ -180,11 +182,11 @@ class EquivariantGraphAttention(nn.Module):
         act = torch.matmul(from_g, g)  # row 0 (l = 0) is replaced by the gate path
         act[:, 0] = F.silu(gates)
         value, _ = self.conv2(act, None, prep["w2"])  # (E, kept, heads V)
-        value = value.view(e, value.shape[1], self.heads, self.value_channels)
-        value = (value * att[:, None, :, None] if grad else value.mul_(att[:, None, :, None])).flatten(2)
+        att = att.repeat_interleave(self.value_channels, dim=1)[:, None, :]  # (E, 1, heads V): contiguous broadcast
+        value = value * att if grad else value.mul_(att)
         # 5. back to the global frame and sum into the targets (accumulated in the output dtype).
         out = torch.bmm(d.transpose(1, 2), value).to(out_dtype)  # (E, K, heads V)
-        return out.new_zeros(n, out.shape[1], out.shape[2]).index_add_(0, dst_local, out)
+        return out.new_zeros(n, out.shape[1], out.shape[2]).index_add_(0, dst_local, out)[:-1]
 
     def flops(self, num_edges: int, num_dst: int) -> int:
         """Matmul FLOPs of one forward (radial MLP, rotations, SO(2) convs, grid maps, projection)."""

@@ -30,6 +30,12 @@ from ._linear import SO3Linear
 __all__ = ["GridFeedForward"]
 
 
+def _inplace(g: Tensor, kind: str) -> Tensor:
+    if kind == "quadratic":
+        return g.addcmul_(g, g)
+    return F.silu(g, inplace=True)
+
+
 class GridFeedForward(nn.Module):
     """See the module doc."""
 
@@ -42,15 +48,23 @@ class GridFeedForward(nn.Module):
         self.grid_weight = nn.Parameter(torch.empty(hidden_channels, hidden_channels).uniform_(-bound, bound))
         self.linear_out = SO3Linear(lmax, hidden_channels, channels)
         self.grid = S2Grid(lmax, lmax, grid_order, edge=False)
+        #: dtype of the grid part (``None``: the input's); ``torch.bfloat16`` runs it on AMX.
+        self.grid_dtype: torch.dtype | None = None
 
     def forward(self, x: Tensor) -> Tensor:
         to_g, from_g = self.grid.matrices(torch.float64 if x.dtype == torch.float64 else torch.float32)
         a = prescale(self.activation)
-        y = self.linear_in(x)
-        g = prescaled_activation(torch.matmul((to_g * a).to(x.dtype), y), self.activation)
-        g = prescaled_activation(g @ (self.grid_weight * a).to(x.dtype), self.activation)
-        rest = torch.matmul(from_g[1:].to(x.dtype), g)
-        z = torch.cat([F.silu(self.scalar(x[..., 0, :])).unsqueeze(-2), rest], dim=-2)
+        cd = self.grid_dtype or x.dtype
+        y = self.linear_in(x).to(cd)
+        g = torch.matmul((to_g * a).to(cd), y)
+        if torch.is_grad_enabled():
+            g = prescaled_activation(g, self.activation)
+            g = prescaled_activation(g @ (self.grid_weight * a).to(cd), self.activation)
+        else:  # inference: update the grid values in place
+            g = _inplace(g, self.activation)
+            g = _inplace(g @ (self.grid_weight * a).to(cd), self.activation)
+        z = torch.matmul(from_g.to(cd), g).to(x.dtype)  # row 0 (l = 0) is replaced by the scalar path
+        z[..., 0, :] = F.silu(self.scalar(x[..., 0, :]))
         return self.linear_out(z)
 
     def flops(self, rows: int) -> int:

@@ -12,6 +12,12 @@ pieces of about ``chunk_size`` edges. Attention normalises over each dst's incom
 edges, so every chunk is computed independently: peak memory is one chunk's working set
 and it stays in cache. ``chunks`` depends only on the indices, so results do not depend
 on the chunk size beyond summation order.
+
+``padded``: the same edges laid out chunk by chunk, each chunk padded to a multiple of
+``PAD`` edges (so the matmul libraries see few distinct shapes: oneDNN builds a kernel per
+shape, which costs more than a chunk's bf16 matmul). A padding edge points from source 0
+to a dummy target ``d1 - d0`` (one row past the chunk's targets), with a valid frame; the
+dummy row has its own softmax and is dropped, so padding never changes a result.
 """
 
 from __future__ import annotations
@@ -23,15 +29,29 @@ from torch import Tensor
 
 from ._layout import EdgeLayout, edge_wigner
 
-__all__ = ["EdgeSet", "build_edge_set", "drop_degenerate", "reverse_edges"]
+__all__ = ["EdgeSet", "PaddedEdges", "build_edge_set", "drop_degenerate", "reverse_edges"]
 
 #: Edges shorter than this fraction of the level radius count as zero-length.
 DEGENERATE_FRACTION = 1e-6
 
+#: Chunk lengths are padded to a multiple of this many edges (see the module doc).
+PAD = 64
+
+
+@dataclass
+class PaddedEdges:
+    """Chunk-padded edge arrays: ``chunks[i] = (p0, p1, d0, d1)`` into them."""
+
+    src: Tensor
+    dst_local: Tensor  # target index within the chunk; the dummy target is ``d1 - d0``
+    vectors: Tensor
+    length: Tensor
+    chunks: list[tuple[int, int, int, int]]
+
 
 @dataclass
 class EdgeSet:
-    """See the module doc. ``wigner`` is computed on first use (``wigner_for``)."""
+    """See the module doc. ``wigner_for`` (on the padded layout) is computed on first use."""
 
     src: Tensor
     dst: Tensor
@@ -53,13 +73,20 @@ class EdgeSet:
         if dtype not in self._wigner:
             base = self._wigner.get(self.vectors.dtype)
             if base is None:
-                base = edge_wigner(self.vectors, self.layout) if self.num_edges else self.vectors.new_zeros(
+                vec = self.padded.vectors
+                base = edge_wigner(vec, self.layout) if vec.shape[0] else vec.new_zeros(
                     0, self.layout.num_kept, self.layout.num_coefficients
                 )
                 self._wigner[self.vectors.dtype] = base
             if dtype != self.vectors.dtype:
                 self._wigner[dtype] = base.to(dtype)
         return self._wigner[dtype]
+
+    @property
+    def padded(self) -> PaddedEdges:
+        if "padded" not in self._wigner:
+            self._wigner["padded"] = _pad(self)
+        return self._wigner["padded"]
 
     def cached(self, key: tuple, make) -> Tensor:
         """Per-edge data shared by the blocks that use this edge set (e.g. the radial basis)."""
@@ -72,6 +99,34 @@ class EdgeSet:
         if self._chunks is None:
             self._chunks = _plan_chunks(self.dst, self.num_dst, self.chunk_size)
         return self._chunks
+
+
+def _pad(edges: "EdgeSet") -> PaddedEdges:
+    dev = edges.src.device
+    pieces, chunks, pos = [], [], 0
+    dst_local = []
+    for e0, e1, d0, d1 in edges.chunks:
+        m = e1 - e0
+        size = -(-max(m, 1) // PAD) * PAD
+        idx = torch.full((size,), -1, dtype=torch.long, device=dev)
+        idx[:m] = torch.arange(e0, e1, device=dev)
+        pieces.append(idx)
+        loc = torch.full((size,), d1 - d0, dtype=torch.long, device=dev)
+        loc[:m] = edges.dst[e0:e1] - d0
+        dst_local.append(loc)
+        chunks.append((pos, pos + size, d0, d1))
+        pos += size
+    if not pieces:
+        z = edges.src.new_zeros(0)
+        return PaddedEdges(z, z, edges.vectors.new_zeros(0, 3), edges.length.new_zeros(0), [])
+    idx = torch.cat(pieces)
+    real = idx >= 0
+    safe = idx.clamp_min(0)
+    src = torch.where(real, edges.src[safe], torch.zeros_like(safe))
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=edges.vectors.dtype, device=dev)
+    vec = torch.where(real[:, None], edges.vectors[safe], up)
+    length = torch.where(real, edges.length[safe], torch.ones_like(edges.length[safe]))
+    return PaddedEdges(src, torch.cat(dst_local), vec, length, chunks)
 
 
 def _plan_chunks(dst: Tensor, num_dst: int, chunk_size: int) -> list[tuple[int, int, int, int]]:

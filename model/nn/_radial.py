@@ -27,12 +27,14 @@ class GaussianBasis(nn.Module):
         self.width = 1.0 / (num_basis - 1)
 
     def forward(self, distance: Tensor) -> Tensor:
+        # The exponent is clamped at -80 (exp = 2e-35, a normal float32): without it most
+        # entries underflow, and exp of such arguments is ~100x slower on x86 CPUs.
         if distance.requires_grad:
             d = (distance[:, None] - self.centres.to(distance.dtype)) / self.width
-            return torch.exp(-0.5 * d * d)
+            return torch.exp((-0.5 * d * d).clamp_min(-80.0))
         with torch.no_grad():  # edge lengths are data: one buffer, updated in place
             d = (distance / self.width)[:, None] - self.centres.to(distance.dtype) / self.width
-            return d.mul_(d).mul_(-0.5).exp_()
+            return d.mul_(d).mul_(-0.5).clamp_min_(-80.0).exp_()
 
     def extra_repr(self) -> str:
         return f"num_basis={self.num_basis}, range=[0, 1]"

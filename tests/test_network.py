@@ -1,0 +1,202 @@
+"""The whole network: equivariance, invariances, batching, determinism, gradients, config."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from orbitgrasp.model.benchmarks.network import main as bench_main
+from orbitgrasp.model.benchmarks.network import synthetic_neighbourhoods
+from orbitgrasp.model.config import (
+    DEFAULT_PRESET,
+    PRESETS,
+    NetworkConfig,
+    config_from_dict,
+    config_to_dict,
+    get_preset,
+)
+from orbitgrasp.model.network import GraspQualityNet
+from orbitgrasp.model.orbit import orbit_directions, orbit_logits
+from orbitgrasp.model.so3 import random_rotations
+from orbitgrasp.model.testing import INVARIANT, POINTS, VECTORS, assert_equivariant, sh_rep
+
+#: A small but complete configuration: three levels, every block kind, L = 3.
+SMALL = get_preset("tiny").replace(lmax=3, mmax=2)
+
+
+def _net(config: NetworkConfig, dtype=torch.float64, seed: int = 0) -> GraspQualityNet:
+    torch.manual_seed(seed)
+    return GraspQualityNet(config).to(dtype).eval()
+
+
+def _inputs(k: int = 1, points: int = 120, seed: int = 0):
+    return synthetic_neighbourhoods(k, points, seed=seed, dtype=torch.float64)
+
+
+# --------------------------------------------------------------------------- config
+def test_paper_presets_parameter_counts():
+    counts = {name: GraspQualityNet(PRESETS[name]).num_parameters() for name in ("l1m1", "l2m2", "l3m2")}
+    assert 3.5e6 < counts["l1m1"] < 4.5e6
+    assert 6.5e6 < counts["l2m2"] < 9e6
+    assert 12e6 < counts["l3m2"] < 15e6
+    assert PRESETS["l3m2"].sphere_channels == 64 and PRESETS["l3m2"].num_attention_blocks == 15
+
+
+def test_config_round_trip_and_unknown_keys():
+    for cfg in PRESETS.values():
+        d = json.loads(json.dumps(config_to_dict(cfg)))
+        assert config_from_dict(d) == cfg
+    with pytest.raises(ValueError, match="unknown NetworkConfig keys.*bogus"):
+        config_from_dict({"lmax": 2, "bogus": 1})
+    with pytest.raises(KeyError, match="unknown preset"):
+        get_preset("l9m9")
+    assert DEFAULT_PRESET in PRESETS
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        PRESETS["l3m2"].lmax = 2  # type: ignore[misc]
+
+
+@pytest.mark.parametrize("changes", [
+    {"mmax": 4}, {"radii": (0.01, 0.02)}, {"fps_ratios": (0.5, 0.3, 0.3)}, {"activation": "relu"},
+    {"blocks_down": (1, 0, 1)}, {"attention_dropout": 1.0},
+])
+def test_config_validation(changes):
+    with pytest.raises(ValueError):
+        NetworkConfig(**{**config_to_dict(NetworkConfig()), **changes})
+
+
+# --------------------------------------------------------------------------- equivariance
+def _model_fn(net):
+    return lambda p, n: net(p, n)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_network_is_equivariant(dtype):
+    net = _net(SMALL, dtype)
+    p, n, _ = _inputs()
+    assert_equivariant(_model_fn(net), [(p, POINTS), (n, VECTORS)], sh_rep(SMALL.lmax), dtype=dtype)
+
+
+@pytest.mark.parametrize("name", [pytest.param("l1m1", marks=pytest.mark.slow), pytest.param("l2m2", marks=pytest.mark.slow), pytest.param("l3m2", marks=pytest.mark.slow), "cpu-l3m2"])
+def test_presets_are_equivariant_on_tiny_inputs(name):
+    cfg = PRESETS[name]
+    net = _net(cfg)
+    p, n, _ = _inputs(points=30)
+    assert_equivariant(_model_fn(net), [(p, POINTS), (n, VECTORS)], sh_rep(cfg.lmax), trials=1)
+
+
+def test_orbit_qualities_are_invariant():
+    """Qualities on the rotated orbit equal those on the original orbit."""
+    net = _net(SMALL)
+    p, n, _ = _inputs()
+    a = orbit_directions(n, 36)
+
+    def qualities(p, n, a):
+        return orbit_logits(net(p, n), a)
+
+    assert_equivariant(qualities, [(p, POINTS), (n, VECTORS), (a, VECTORS)], INVARIANT)
+
+
+def test_silu_variant_error_is_small_but_not_exact():
+    net = _net(SMALL.replace(activation="silu"))
+    p, n, _ = _inputs()
+    err = assert_equivariant(_model_fn(net), [(p, POINTS), (n, VECTORS)], sh_rep(SMALL.lmax), tolerance=1e-2)
+    assert err > 1e-10  # aliasing of SiLU on a finite grid
+
+
+def test_bf16_edges_error_is_bounded():
+    net = _net(SMALL, torch.float32).set_edge_dtype(torch.bfloat16)
+    p, n, _ = _inputs()
+    err = assert_equivariant(_model_fn(net), [(p, POINTS), (n, VECTORS)], sh_rep(SMALL.lmax),
+                             dtype=torch.float32, tolerance=5e-2)
+    ref = _net(SMALL, torch.float32)(p.float(), n.float())
+    got = net(p.float(), n.float())
+    assert err < 5e-2 and ((got - ref).abs().max() / ref.abs().max()).item() < 5e-2
+
+
+# --------------------------------------------------------------------------- invariances, batching
+def test_translation_invariance_and_centring():
+    net = _net(SMALL)
+    p, n, _ = _inputs()
+    out = net(p, n)
+    torch.testing.assert_close(net(p + torch.tensor([0.3, -2.0, 5.0], dtype=p.dtype), n), out, atol=1e-9, rtol=0)
+
+
+def test_permutation_equivariance():
+    net = _net(SMALL)
+    p, n, _ = _inputs()
+    perm = torch.randperm(p.shape[0], generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(net(p[perm], n[perm]), net(p, n)[perm], atol=1e-9, rtol=1e-7)
+
+
+def test_ragged_batch_equals_separate_passes():
+    net = _net(SMALL)
+    p, n, b = _inputs(k=3, points=100)
+    out = net(p, n, b)
+    # ragged: drop 30 points of the middle neighbourhood
+    keep = torch.ones(p.shape[0], dtype=torch.bool)
+    keep[100:130] = False
+    out_r = net(p[keep], n[keep], b[keep])
+    for s in range(3):
+        m = b == s
+        torch.testing.assert_close(out[m], net(p[m], n[m]), atol=1e-9, rtol=1e-7)
+        mr = b[keep] == s
+        torch.testing.assert_close(out_r[mr], net(p[keep][b[keep] == s], n[keep][b[keep] == s]), atol=1e-9, rtol=1e-7)
+
+
+def test_chunk_size_does_not_change_the_result():
+    net = _net(SMALL)
+    p, n, _ = _inputs()
+    out = net(p, n)
+    net.edge_chunk_size = 37
+    torch.testing.assert_close(net(p, n), out, atol=1e-10, rtol=0)
+
+
+def test_no_grad_path_matches_autograd_path():
+    net = _net(SMALL)
+    p, n, _ = _inputs()
+    out = net(p, n)
+    with torch.no_grad():
+        torch.testing.assert_close(net(p, n), out, atol=1e-12, rtol=0)
+
+
+def test_determinism_for_a_fixed_seed():
+    p, n, _ = _inputs()
+    a, b = _net(SMALL, seed=5), _net(SMALL, seed=5)
+    for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items()):
+        assert ka == kb and torch.equal(va, vb)
+    assert torch.equal(a(p, n), b(p, n))
+    assert not torch.equal(a(p, n), _net(SMALL, seed=6)(p, n))
+
+
+def test_gradients_reach_every_parameter():
+    net = _net(SMALL.replace(attention_dropout=0.0, projection_dropout=0.0, drop_path=0.0)).train()
+    p, n, b = _inputs(k=2, points=100)
+    out = net(p, n, b)
+    (out * torch.randn_like(out)).sum().backward()
+    for name, param in net.named_parameters():
+        assert param.grad is not None, name
+        assert torch.isfinite(param.grad).all(), name
+        assert param.grad.abs().max() > 0, name
+
+
+def test_output_shape_and_flops():
+    net = _net(get_preset("tiny"), torch.float32)
+    p, n, b = synthetic_neighbourhoods(2, 80)
+    out = net(p, n, b)
+    assert out.shape == (160, 9)
+    g = net.build_graph(p, b, 2)
+    assert net.flops(g) > 0 and g.edge_counts(net.config)["total"] > 0
+
+
+def test_bench_list_and_small_run(capsys):
+    assert bench_main(["--list", "--json"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert {r["preset"] for r in rows} == set(PRESETS)
+    assert bench_main(["--preset", "tiny", "--k", "2", "--points", "100", "--repeat", "1", "--json"]) == 0
+    rec = json.loads(capsys.readouterr().out.splitlines()[-1])
+    for key in ("preset", "params", "flops_forward", "forward_s", "forward_backward_s", "peak_mem_mb", "k", "points"):
+        assert key in rec
+    assert rec["k"] == 2 and rec["points"] == 100 and rec["forward_backward_s"] > 0
