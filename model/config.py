@@ -20,7 +20,14 @@ from typing import Any
 
 from .nn import ACTIVATIONS
 
-__all__ = ["NetworkConfig", "PRESETS", "DEFAULT_PRESET", "get_preset", "config_from_dict", "config_to_dict"]
+__all__ = [
+    "DEFAULT_PRESET",
+    "PRESETS",
+    "NetworkConfig",
+    "config_from_dict",
+    "config_to_dict",
+    "get_preset",
+]
 
 
 @dataclass(frozen=True)
@@ -37,7 +44,8 @@ class NetworkConfig:
     block is the up-sampling block; the top level's up blocks just continue there).
     ``activation``: the S^2 grid nonlinearity (``quadratic``: exact equivariance;
     ``silu``: EquiFormerV2's, approximate), ``grid_order``: polynomial degree the grids are
-    exact for (``None``: exact for the activation). ``position_scale`` (metres) divides the
+    exact for (``None``: exact for the activation). ``ffn_grid_mlp``: the FFN's pointwise
+    MLP on the sphere grid (two activations) or, if ``False``, one separable S^2 activation. ``position_scale`` (metres) divides the
     coordinates in the embedding.
     """
 
@@ -58,6 +66,7 @@ class NetworkConfig:
     blocks_up: tuple[int, ...] = (2, 3, 2)
     activation: str = "quadratic"
     grid_order: int | None = None
+    ffn_grid_mlp: bool = True
     attention_dropout: float = 0.1
     projection_dropout: float = 0.1
     drop_path: float = 0.05
@@ -72,9 +81,13 @@ class NetworkConfig:
             raise ValueError("need at least one level")
         for name in ("radii", "max_neighbors", "blocks_down", "blocks_up"):
             if len(getattr(self, name)) != n:
-                raise ValueError(f"{name} has {len(getattr(self, name))} entries, fps_ratios has {n}")
+                raise ValueError(
+                    f"{name} has {len(getattr(self, name))} entries, fps_ratios has {n}"
+                )
         if not 0 <= self.mmax <= self.lmax or self.lmax < 1:
-            raise ValueError(f"need 1 <= lmax and 0 <= mmax <= lmax, got lmax={self.lmax}, mmax={self.mmax}")
+            raise ValueError(
+                f"need 1 <= lmax and 0 <= mmax <= lmax, got lmax={self.lmax}, mmax={self.mmax}"
+            )
         if self.mmax < 1:
             raise ValueError("mmax must be >= 1")
         if self.fps_ratios[0] != 1.0:
@@ -86,13 +99,22 @@ class NetworkConfig:
         if any(b < 0 for b in self.blocks_down + self.blocks_up):
             raise ValueError("block counts must be >= 0")
         if any(b < 1 for b in self.blocks_down[1:]) or any(b < 1 for b in self.blocks_up[:-1]):
-            raise ValueError("levels above 0 need a down-sampling block, levels below the top an up-sampling block")
+            raise ValueError(
+                "levels above 0 need a down-sampling block, levels below the top an up-sampling block"
+            )
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {ACTIVATIONS}, got {self.activation!r}")
         if self.grid_order is not None and self.grid_order < 1:
             raise ValueError("grid_order must be >= 1")
-        for name in ("sphere_channels", "attn_hidden_channels", "num_heads", "attn_alpha_channels",
-                     "attn_value_channels", "ffn_hidden_channels", "edge_channels"):
+        for name in (
+            "sphere_channels",
+            "attn_hidden_channels",
+            "num_heads",
+            "attn_alpha_channels",
+            "attn_value_channels",
+            "ffn_hidden_channels",
+            "edge_channels",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1")
         if self.num_radial_basis < 2:
@@ -121,16 +143,20 @@ class NetworkConfig:
 
     @property
     def ffn_grid_order(self) -> int:
-        """Exactness order of the FFN grid (two activations compose to degree 4)."""
-        return self.grid_order if self.grid_order is not None else 4
+        """Exactness order of the FFN grid (two activations compose to degree 4, one is 2)."""
+        if self.grid_order is not None:
+            return self.grid_order
+        return 4 if self.ffn_grid_mlp else 2
 
-    def replace(self, **changes: Any) -> "NetworkConfig":
+    def replace(self, **changes: Any) -> NetworkConfig:
         return dataclasses.replace(self, **changes)
 
 
 def config_to_dict(config: NetworkConfig) -> dict[str, Any]:
     """Plain JSON-ready dict (tuples become lists)."""
-    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()}
+    return {
+        k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(config).items()
+    }
 
 
 def config_from_dict(d: dict[str, Any]) -> NetworkConfig:
@@ -144,29 +170,52 @@ def config_from_dict(d: dict[str, Any]) -> NetworkConfig:
 
 _PAPER = NetworkConfig()
 
-#: Ours for 2 CPU cores: L = 3 output (the paper's best degree), half the width, a smaller
-#: edge budget (fewer blocks, fewer neighbours per level).
+#: Ours for 2 CPU cores: half the width, one block per level and direction (7 attention
+#: blocks with the output block), at most 8 / 16 / 16 neighbours, and the FFN's single
+#: separable S^2 activation instead of the grid MLP (EquiFormerV2's ``use_grid_mlp=False``).
+#: Chosen by cost (k = 10 neighbourhoods in < 1 s on 2 cores); their grasp quality
+#: against the paper presets still has to be measured on training data.
 _CPU = _PAPER.replace(
-    sphere_channels=32, attn_hidden_channels=32, num_heads=4, attn_alpha_channels=16, attn_value_channels=8,
-    ffn_hidden_channels=64, edge_channels=32, num_radial_basis=64,
-    max_neighbors=(12, 24, 24), blocks_down=(1, 2, 1), blocks_up=(1, 2, 1),
+    sphere_channels=32,
+    attn_hidden_channels=32,
+    num_heads=4,
+    attn_alpha_channels=16,
+    attn_value_channels=8,
+    ffn_hidden_channels=64,
+    edge_channels=32,
+    num_radial_basis=64,
+    ffn_grid_mlp=False,
+    max_neighbors=(8, 16, 16),
+    blocks_down=(1, 1, 1),
+    blocks_up=(1, 1, 1),
 )
 
 PRESETS: dict[str, NetworkConfig] = {
     "l1m1": _PAPER.replace(lmax=1, mmax=1),
     "l2m2": _PAPER.replace(lmax=2, mmax=2),
     "l3m2": _PAPER,
+    "cpu-l2m2": _CPU.replace(lmax=2, mmax=2),
     "cpu-l3m2": _CPU,
     # A few thousand parameters: smoke tests and CI, not for grasping.
     "tiny": _PAPER.replace(
-        lmax=2, mmax=2, sphere_channels=8, attn_hidden_channels=8, num_heads=2, attn_alpha_channels=8,
-        attn_value_channels=4, ffn_hidden_channels=16, edge_channels=8, num_radial_basis=16,
-        max_neighbors=(8, 16, 16), blocks_down=(1, 1, 1), blocks_up=(1, 1, 1),
+        lmax=2,
+        mmax=2,
+        sphere_channels=8,
+        attn_hidden_channels=8,
+        num_heads=2,
+        attn_alpha_channels=8,
+        attn_value_channels=4,
+        ffn_hidden_channels=16,
+        edge_channels=8,
+        num_radial_basis=16,
+        max_neighbors=(8, 16, 16),
+        blocks_down=(1, 1, 1),
+        blocks_up=(1, 1, 1),
     ),
 }
 
 #: The preset the service loads on CPU.
-DEFAULT_PRESET = "cpu-l3m2"
+DEFAULT_PRESET = "cpu-l2m2"
 
 
 def get_preset(name: str) -> NetworkConfig:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from .cloud import farthest_point_sampling, radius_neighbors
+from .cloud import farthest_point_sampling, radius_neighbors, segment_offsets
 from .config import NetworkConfig
 from .nn import (
     EdgeLayout,
@@ -45,7 +45,7 @@ from .nn import (
     reverse_edges,
 )
 
-__all__ = ["GraspQualityNet", "Graph", "DEFAULT_EDGE_CHUNK", "configure_cpu_allocator"]
+__all__ = ["DEFAULT_EDGE_CHUNK", "Graph", "GraspQualityNet", "configure_cpu_allocator"]
 
 #: Edges per chunk of the attention (a run-time knob: results do not depend on it).
 DEFAULT_EDGE_CHUNK = 4096
@@ -80,11 +80,14 @@ def configure_cpu_allocator(mmap_threshold: int = 1 << 30) -> bool:
     """Keep large CPU tensors on glibc's heap instead of fresh ``mmap`` pages (call once per process).
 
     glibc serves allocations above ``M_MMAP_THRESHOLD`` (at most 32 MiB by default) with
-    new pages that the kernel must fault in and zero on every call; the network's edge
-    tensors are of that size, and on the 2-core machine this costs 2-4x on memory-bound
-    ops. Raising the threshold and disabling trimming keeps freed memory for reuse
-    (peak RSS then stays at the high-water mark). Returns ``False`` where glibc's
-    ``mallopt`` is unavailable (other platforms), doing nothing. Not called on import.
+    new pages that the kernel must fault in and zero on every call: for unchunked
+    ``(E, K, C)`` edge tensors on the 2-core machine this cost 2-4x on memory-bound ops;
+    with the chunked attention the gain is smaller and varies between runs (measured
+    0-20%: ``l3m2``, one neighbourhood, bf16: 2.65 s -> 2.13 s in one A/B run, none in
+    another). Freed memory stays in the process (peak RSS stays at its high-water mark,
+    ~25% higher for ``l3m2`` k = 10). Returns ``False`` where glibc's ``mallopt`` is
+    unavailable, doing nothing. Not called on import: the benchmark calls it, the service
+    may.
     """
     import ctypes
     import ctypes.util
@@ -114,25 +117,41 @@ class GraspQualityNet(nn.Module):
         super().__init__()
         self.config = config
         self.edge_chunk_size = DEFAULT_EDGE_CHUNK
+        #: whether :meth:`set_edge_dtype` also lowers the FFN's grid part (slower on CPU: measured)
+        self.ffn_grid_low_precision = False
         c = config
         self.layout = EdgeLayout(c.lmax, c.mmax)
-        attention = dict(
-            hidden_channels=c.attn_hidden_channels, num_heads=c.num_heads, alpha_channels=c.attn_alpha_channels,
-            value_channels=c.attn_value_channels, edge_channels=c.edge_channels,
-            num_radial_basis=c.num_radial_basis, grid_order=c.edge_grid_order,
-        )
+        attention = {
+            "hidden_channels": c.attn_hidden_channels,
+            "num_heads": c.num_heads,
+            "alpha_channels": c.attn_alpha_channels,
+            "value_channels": c.attn_value_channels,
+            "edge_channels": c.edge_channels,
+            "num_radial_basis": c.num_radial_basis,
+            "grid_order": c.edge_grid_order,
+        }
         block = dict(
-            ffn_hidden_channels=c.ffn_hidden_channels, activation=c.activation, ffn_grid_order=c.ffn_grid_order,
-            drop_path=c.drop_path, norm_eps=c.norm_eps, attention_dropout=c.attention_dropout,
-            projection_dropout=c.projection_dropout, **attention,
+            ffn_hidden_channels=c.ffn_hidden_channels,
+            activation=c.activation,
+            ffn_grid_order=c.ffn_grid_order,
+            drop_path=c.drop_path,
+            norm_eps=c.norm_eps,
+            attention_dropout=c.attention_dropout,
+            ffn_grid_mlp=c.ffn_grid_mlp,
+            projection_dropout=c.projection_dropout,
+            **attention,
         )
         self.embedding = PointEmbedding(c.lmax, c.sphere_channels, position_scale=c.position_scale)
         self.down = nn.ModuleList(
-            nn.ModuleList(TransformerBlock(c.lmax, c.mmax, c.sphere_channels, **block) for _ in range(n))
+            nn.ModuleList(
+                TransformerBlock(c.lmax, c.mmax, c.sphere_channels, **block) for _ in range(n)
+            )
             for n in c.blocks_down
         )
         self.up = nn.ModuleList(
-            nn.ModuleList(TransformerBlock(c.lmax, c.mmax, c.sphere_channels, **block) for _ in range(n))
+            nn.ModuleList(
+                TransformerBlock(c.lmax, c.mmax, c.sphere_channels, **block) for _ in range(n)
+            )
             for n in c.blocks_up
         )
         self.output_norm = EquivariantRMSNorm(c.lmax, c.sphere_channels, eps=c.norm_eps)
@@ -155,16 +174,19 @@ class GraspQualityNet(nn.Module):
         within, down, up = [], [None], [None]
         for i in range(c.num_levels):
             p, b, r, k = positions[i], batches[i], c.radii[i], c.max_neighbors[i]
-            src, dst = radius_neighbors(p, p, r, k, b, b, loop=False)
+            src, dst = _radius_by_segment(p, p, r, k, b, b, num_segments, loop=False)
             src, dst = drop_degenerate(src, dst, p, p, r)
             within.append(build_edge_set(src, dst, p, p, r, self.layout, chunk))
             if i > 0:
                 q = positions[i - 1]
                 # One extra neighbour: the sample's own copy at distance 0 is dropped.
-                src, dst = radius_neighbors(p, q, r, k + 1, b, batches[i - 1], loop=True)
+                src, dst = _radius_by_segment(
+                    p, q, r, k + 1, b, batches[i - 1], num_segments, loop=True
+                )
                 src, dst = drop_degenerate(src, dst, q, p, r)
                 src, dst = _keep_nearest(src, dst, p.shape[0], k)
-                d = build_edge_set(src, dst, q, p, r, self.layout, chunk)
+                # each is used by exactly one block: no per-edge storage
+                d = build_edge_set(src, dst, q, p, r, self.layout, chunk, shared=False)
                 down.append(d)
                 up.append(reverse_edges(d, p, q, r))
         return Graph(positions, batches, samples, within, down, up, num_segments)
@@ -202,18 +224,30 @@ class GraspQualityNet(nn.Module):
         n = self.output_norm(h)
         return self.output(n, n, graph.within[0])[..., 0]
 
-    def set_edge_dtype(self, dtype: torch.dtype | None) -> "GraspQualityNet":
+    def set_edge_dtype(self, dtype: torch.dtype | None) -> GraspQualityNet:
         """Run the per-edge computation of every attention block in ``dtype`` (``None``: input dtype).
 
-        ``torch.bfloat16`` puts the edge matmuls and the FFN's sphere-grid part on
-        AMX/tensor cores; node features, norms, the residual stream, softmax and the sums
-        over edges stay in the input dtype.
+        ``torch.bfloat16`` puts the edge matmuls (rotations, radial MLP, SO(2) convolutions)
+        on AMX/tensor cores; the sphere-grid activations, node features, norms, the FFN,
+        softmax and the sums over edges stay in the input dtype (on CPU bf16 elementwise
+        work is slower than float32; ``ffn_grid_low_precision`` lowers the FFN grid too).
         """
         for m in self.modules():
             if isinstance(m, EquivariantGraphAttention):
                 m.edge_dtype = dtype
-            elif isinstance(m, GridFeedForward):
+            elif isinstance(m, GridFeedForward) and self.ffn_grid_low_precision:
                 m.grid_dtype = dtype
+        return self
+
+    def set_checkpointing(self, enabled: bool) -> GraspQualityNet:
+        """Recompute the attention's per-edge work in the backward pass (training memory).
+
+        With it, a training step keeps only node features for the backward pass (about
+        one forward more of compute); without it every edge chunk's intermediates are kept.
+        """
+        for m in self.modules():
+            if isinstance(m, EquivariantGraphAttention):
+                m.checkpoint = enabled
         return self
 
     # ------------------------------------------------------------------ accounting
@@ -241,6 +275,41 @@ class GraspQualityNet(nn.Module):
     def extra_repr(self) -> str:
         c = self.config
         return f"lmax={c.lmax}, mmax={c.mmax}, channels={c.sphere_channels}, levels={c.num_levels}"
+
+
+def _radius_by_segment(
+    query: Tensor,
+    points: Tensor,
+    radius: float,
+    k: int,
+    bq: Tensor,
+    bp: Tensor,
+    num_segments: int,
+    *,
+    loop: bool,
+) -> tuple[Tensor, Tensor]:
+    """:func:`radius_neighbors` called once per segment (same output as one batched call).
+
+    The batched call groups several segments into one distance block and masks the
+    cross-segment pairs; for many 800-point neighbourhoods that is ~2.5x slower than one
+    block per segment (measured: 10 x 800 points, 0.11 s vs 0.045 s).
+    """
+    if num_segments <= 1:
+        return radius_neighbors(query, points, radius, k, bq, bp, loop=loop)
+    qo = segment_offsets(bq, num_segments).tolist()
+    po = segment_offsets(bp, num_segments).tolist()
+    srcs, dsts = [], []
+    for s in range(num_segments):
+        q, p = query[qo[s] : qo[s + 1]], points[po[s] : po[s + 1]]
+        if q.shape[0] == 0 or p.shape[0] == 0:
+            continue
+        src, dst = radius_neighbors(q, p, radius, k, loop=loop)
+        srcs.append(src + po[s])
+        dsts.append(dst + qo[s])
+    if not srcs:
+        empty = torch.zeros(0, dtype=torch.long, device=query.device)
+        return empty, empty.clone()
+    return torch.cat(srcs), torch.cat(dsts)
 
 
 def _keep_nearest(src: Tensor, dst: Tensor, num_dst: int, k: int) -> tuple[Tensor, Tensor]:

@@ -20,7 +20,7 @@ from safetensors.torch import save_file
 from .config import config_from_dict, config_to_dict
 from .network import GraspQualityNet
 
-__all__ = ["FORMAT", "WeightsError", "save_weights", "load_weights", "sha256_file"]
+__all__ = ["FORMAT", "WeightsError", "load_weights", "save_weights", "sha256_file"]
 
 FORMAT = "orbitgrasp.network/1"
 _RESERVED = ("format", "config")
@@ -30,14 +30,16 @@ class WeightsError(ValueError):
     """A weights file that does not match the network it describes (or is not ours)."""
 
 
-def save_weights(model: GraspQualityNet, path: str | Path, metadata: dict[str, str] | None = None) -> Path:
+def save_weights(
+    model: GraspQualityNet, path: str | Path, metadata: dict[str, str] | None = None
+) -> Path:
     """Write ``model``'s parameters and config to ``path`` (``.safetensors``); returns the path."""
     meta = dict(metadata or {})
     for key, value in meta.items():
         if key in _RESERVED:
             raise ValueError(f"metadata key {key!r} is reserved")
         if not isinstance(key, str) or not isinstance(value, str):
-            raise ValueError("metadata must map str to str")
+            raise TypeError("metadata must map str to str")
     meta["format"] = FORMAT
     meta["config"] = json.dumps(config_to_dict(model.config), sort_keys=True)
     tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
@@ -46,7 +48,9 @@ def save_weights(model: GraspQualityNet, path: str | Path, metadata: dict[str, s
     return path
 
 
-def load_weights(path: str | Path, *, device: str | torch.device = "cpu") -> tuple[GraspQualityNet, dict[str, str]]:
+def load_weights(
+    path: str | Path, *, device: str | torch.device = "cpu"
+) -> tuple[GraspQualityNet, dict[str, str]]:
     """``(model in eval mode, user metadata)`` from a file written by :func:`save_weights`.
 
     Raises:
@@ -61,14 +65,20 @@ def load_weights(path: str | Path, *, device: str | torch.device = "cpu") -> tup
             config = config_from_dict(json.loads(meta["config"]))
         except (KeyError, ValueError, TypeError) as exc:
             raise WeightsError(f"{path}: bad config in metadata: {exc}") from exc
-        tensors = {k: f.get_tensor(k) for k in f.keys()}
+        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open is not a dict)
     model = GraspQualityNet(config)
     expected = model.state_dict()
     missing = sorted(set(expected) - set(tensors))
     unexpected = sorted(set(tensors) - set(expected))
     if missing or unexpected:
-        raise WeightsError(f"{path}: missing tensors {missing[:10]}, unexpected tensors {unexpected[:10]}")
-    bad = [f"{k}: file {tuple(v.shape)} vs model {tuple(expected[k].shape)}" for k, v in tensors.items() if v.shape != expected[k].shape]
+        raise WeightsError(
+            f"{path}: missing tensors {missing[:10]}, unexpected tensors {unexpected[:10]}"
+        )
+    bad = [
+        f"{k}: file {tuple(v.shape)} vs model {tuple(expected[k].shape)}"
+        for k, v in tensors.items()
+        if v.shape != expected[k].shape
+    ]
     if bad:
         raise WeightsError(f"{path}: shape mismatch: {'; '.join(bad[:10])}")
     model.load_state_dict(tensors, strict=True)

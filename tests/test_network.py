@@ -7,7 +7,6 @@ import json
 
 import pytest
 import torch
-
 from orbitgrasp.model.benchmarks.network import main as bench_main
 from orbitgrasp.model.benchmarks.network import synthetic_neighbourhoods
 from orbitgrasp.model.config import (
@@ -20,7 +19,6 @@ from orbitgrasp.model.config import (
 )
 from orbitgrasp.model.network import GraspQualityNet
 from orbitgrasp.model.orbit import orbit_directions, orbit_logits
-from orbitgrasp.model.so3 import random_rotations
 from orbitgrasp.model.testing import INVARIANT, POINTS, VECTORS, assert_equivariant, sh_rep
 
 #: A small but complete configuration: three levels, every block kind, L = 3.
@@ -38,7 +36,9 @@ def _inputs(k: int = 1, points: int = 120, seed: int = 0):
 
 # --------------------------------------------------------------------------- config
 def test_paper_presets_parameter_counts():
-    counts = {name: GraspQualityNet(PRESETS[name]).num_parameters() for name in ("l1m1", "l2m2", "l3m2")}
+    counts = {
+        name: GraspQualityNet(PRESETS[name]).num_parameters() for name in ("l1m1", "l2m2", "l3m2")
+    }
     assert 3.5e6 < counts["l1m1"] < 4.5e6
     assert 6.5e6 < counts["l2m2"] < 9e6
     assert 12e6 < counts["l3m2"] < 15e6
@@ -58,10 +58,17 @@ def test_config_round_trip_and_unknown_keys():
         PRESETS["l3m2"].lmax = 2  # type: ignore[misc]
 
 
-@pytest.mark.parametrize("changes", [
-    {"mmax": 4}, {"radii": (0.01, 0.02)}, {"fps_ratios": (0.5, 0.3, 0.3)}, {"activation": "relu"},
-    {"blocks_down": (1, 0, 1)}, {"attention_dropout": 1.0},
-])
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"mmax": 4},
+        {"radii": (0.01, 0.02)},
+        {"fps_ratios": (0.5, 0.3, 0.3)},
+        {"activation": "relu"},
+        {"blocks_down": (1, 0, 1)},
+        {"attention_dropout": 1.0},
+    ],
+)
 def test_config_validation(changes):
     with pytest.raises(ValueError):
         NetworkConfig(**{**config_to_dict(NetworkConfig()), **changes})
@@ -74,12 +81,30 @@ def _model_fn(net):
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_network_is_equivariant(dtype):
+    # float32 without the 1 m test translation: float32 holds coordinates near 1 m only to
+    # ~6e-8 m, which can flip FPS/neighbour choices (a discontinuity of any kNN/FPS graph);
+    # the network's inputs are mean-centred neighbourhoods. float64 is checked translated.
     net = _net(SMALL, dtype)
     p, n, _ = _inputs()
-    assert_equivariant(_model_fn(net), [(p, POINTS), (n, VECTORS)], sh_rep(SMALL.lmax), dtype=dtype)
+    assert_equivariant(
+        _model_fn(net),
+        [(p, POINTS), (n, VECTORS)],
+        sh_rep(SMALL.lmax),
+        dtype=dtype,
+        translate=dtype == torch.float64,
+    )
 
 
-@pytest.mark.parametrize("name", [pytest.param("l1m1", marks=pytest.mark.slow), pytest.param("l2m2", marks=pytest.mark.slow), pytest.param("l3m2", marks=pytest.mark.slow), "cpu-l3m2"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param("l1m1", marks=pytest.mark.slow),
+        pytest.param("l2m2", marks=pytest.mark.slow),
+        pytest.param("l3m2", marks=pytest.mark.slow),
+        "cpu-l2m2",
+        "cpu-l3m2",
+    ],
+)
 def test_presets_are_equivariant_on_tiny_inputs(name):
     cfg = PRESETS[name]
     net = _net(cfg)
@@ -102,15 +127,23 @@ def test_orbit_qualities_are_invariant():
 def test_silu_variant_error_is_small_but_not_exact():
     net = _net(SMALL.replace(activation="silu"))
     p, n, _ = _inputs()
-    err = assert_equivariant(_model_fn(net), [(p, POINTS), (n, VECTORS)], sh_rep(SMALL.lmax), tolerance=1e-2)
+    err = assert_equivariant(
+        _model_fn(net), [(p, POINTS), (n, VECTORS)], sh_rep(SMALL.lmax), tolerance=1e-2
+    )
     assert err > 1e-10  # aliasing of SiLU on a finite grid
 
 
 def test_bf16_edges_error_is_bounded():
     net = _net(SMALL, torch.float32).set_edge_dtype(torch.bfloat16)
     p, n, _ = _inputs()
-    err = assert_equivariant(_model_fn(net), [(p, POINTS), (n, VECTORS)], sh_rep(SMALL.lmax),
-                             dtype=torch.float32, tolerance=5e-2)
+    err = assert_equivariant(
+        _model_fn(net),
+        [(p, POINTS), (n, VECTORS)],
+        sh_rep(SMALL.lmax),
+        dtype=torch.float32,
+        tolerance=5e-2,
+        translate=False,
+    )
     ref = _net(SMALL, torch.float32)(p.float(), n.float())
     got = net(p.float(), n.float())
     assert err < 5e-2 and ((got - ref).abs().max() / ref.abs().max()).item() < 5e-2
@@ -121,7 +154,9 @@ def test_translation_invariance_and_centring():
     net = _net(SMALL)
     p, n, _ = _inputs()
     out = net(p, n)
-    torch.testing.assert_close(net(p + torch.tensor([0.3, -2.0, 5.0], dtype=p.dtype), n), out, atol=1e-9, rtol=0)
+    torch.testing.assert_close(
+        net(p + torch.tensor([0.3, -2.0, 5.0], dtype=p.dtype), n), out, atol=1e-9, rtol=0
+    )
 
 
 def test_permutation_equivariance():
@@ -143,7 +178,9 @@ def test_ragged_batch_equals_separate_passes():
         m = b == s
         torch.testing.assert_close(out[m], net(p[m], n[m]), atol=1e-9, rtol=1e-7)
         mr = b[keep] == s
-        torch.testing.assert_close(out_r[mr], net(p[keep][b[keep] == s], n[keep][b[keep] == s]), atol=1e-9, rtol=1e-7)
+        torch.testing.assert_close(
+            out_r[mr], net(p[keep][b[keep] == s], n[keep][b[keep] == s]), atol=1e-9, rtol=1e-7
+        )
 
 
 def test_chunk_size_does_not_change_the_result():
@@ -195,8 +232,32 @@ def test_bench_list_and_small_run(capsys):
     assert bench_main(["--list", "--json"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert {r["preset"] for r in rows} == set(PRESETS)
-    assert bench_main(["--preset", "tiny", "--k", "2", "--points", "100", "--repeat", "1", "--json"]) == 0
+    assert (
+        bench_main(["--preset", "tiny", "--k", "2", "--points", "100", "--repeat", "1", "--json"])
+        == 0
+    )
     rec = json.loads(capsys.readouterr().out.splitlines()[-1])
-    for key in ("preset", "params", "flops_forward", "forward_s", "forward_backward_s", "peak_mem_mb", "k", "points"):
+    for key in (
+        "preset",
+        "params",
+        "flops_forward",
+        "forward_s",
+        "forward_backward_s",
+        "peak_mem_mb",
+        "k",
+        "points",
+    ):
         assert key in rec
     assert rec["k"] == 2 and rec["points"] == 100 and rec["forward_backward_s"] > 0
+
+
+def test_checkpointing_gives_the_same_gradients():
+    cfg = SMALL.replace(attention_dropout=0.0, projection_dropout=0.0, drop_path=0.0)
+    p, n, _ = _inputs()
+    grads = []
+    for ckpt in (False, True):
+        net = _net(cfg).train().set_checkpointing(ckpt)
+        net(p, n).square().sum().backward()
+        grads.append({k: v.grad.clone() for k, v in net.named_parameters()})
+    for k in grads[0]:
+        torch.testing.assert_close(grads[1][k], grads[0][k], atol=1e-10, rtol=1e-8)

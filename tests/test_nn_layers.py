@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-
+from orbitgrasp.model.cloud import radius_neighbors
 from orbitgrasp.model.nn import (
     DropPath,
     EdgeLayout,
@@ -24,7 +24,6 @@ from orbitgrasp.model.nn import (
     drop_degenerate,
     edge_wigner,
 )
-from orbitgrasp.model.cloud import radius_neighbors
 from orbitgrasp.model.so3 import sh_dim, spherical_harmonics
 from orbitgrasp.model.testing import INVARIANT, POINTS, VECTORS, assert_equivariant, sh_rep
 
@@ -44,7 +43,9 @@ def _cloud(n: int, seed: int = 0, scale: float = 0.03) -> tuple[torch.Tensor, to
     return p, nrm / nrm.norm(dim=-1, keepdim=True)
 
 
-def _edges(points: torch.Tensor, layout: EdgeLayout, radius: float = 0.04, k: int = 10, chunk: int = 64):
+def _edges(
+    points: torch.Tensor, layout: EdgeLayout, radius: float = 0.04, k: int = 10, chunk: int = 64
+):
     src, dst = radius_neighbors(points, points, radius, k, loop=False)
     src, dst = drop_degenerate(src, dst, points, points, radius)
     return build_edge_set(src, dst, points, points, radius, layout, chunk)
@@ -67,7 +68,9 @@ def test_edge_wigner_aligns_edges(lmax, mmax):
     v = torch.randn(50, 3, dtype=torch.float64)
     d = edge_wigner(v, lay)
     y = d @ spherical_harmonics(v, lmax)[..., None]
-    want = spherical_harmonics(torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64), lmax)[0, list(lay.kept_index)]
+    want = spherical_harmonics(torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64), lmax)[
+        0, list(lay.kept_index)
+    ]
     torch.testing.assert_close(y[..., 0], want.expand_as(y[..., 0]), atol=1e-12, rtol=0)
 
 
@@ -94,7 +97,9 @@ def test_grid_projects_squares_exactly():
 @pytest.mark.parametrize("lmax", [1, 2, 3])
 def test_so3_linear(dtype, lmax):
     layer = SO3Linear(lmax, 6, 5).to(dtype)
-    assert_equivariant(layer, [(_features(7, lmax, 6), sh_rep(lmax, -2))], sh_rep(lmax, -2), dtype=dtype)
+    assert_equivariant(
+        layer, [(_features(7, lmax, 6), sh_rep(lmax, -2))], sh_rep(lmax, -2), dtype=dtype
+    )
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -104,7 +109,9 @@ def test_rms_norm(dtype, lmax):
     with torch.no_grad():
         layer.weight.uniform_(0.5, 1.5)
         layer.bias.normal_()
-    assert_equivariant(layer, [(_features(7, lmax, 6), sh_rep(lmax, -2))], sh_rep(lmax, -2), dtype=dtype)
+    assert_equivariant(
+        layer, [(_features(7, lmax, 6), sh_rep(lmax, -2))], sh_rep(lmax, -2), dtype=dtype
+    )
 
 
 def test_rms_norm_normalises():
@@ -119,16 +126,22 @@ def test_rms_norm_normalises():
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("lmax", [1, 2, 3])
 def test_node_separable_activation(dtype, lmax):
-    layer = SeparableS2Activation(lmax, lmax, 5, activation="quadratic", grid_order=2, edge=False).to(dtype)
+    layer = SeparableS2Activation(
+        lmax, lmax, 5, activation="quadratic", grid_order=2, edge=False
+    ).to(dtype)
     x, s = _features(6, lmax, 5), torch.randn(6, 5, dtype=torch.float64)
-    assert_equivariant(layer, [(x, sh_rep(lmax, -2)), (s, INVARIANT)], sh_rep(lmax, -2), dtype=dtype)
+    assert_equivariant(
+        layer, [(x, sh_rep(lmax, -2)), (s, INVARIANT)], sh_rep(lmax, -2), dtype=dtype
+    )
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("lmax", [1, 2, 3])
 def test_grid_feed_forward(dtype, lmax):
     layer = GridFeedForward(lmax, 6, 12, activation="quadratic", grid_order=4).to(dtype)
-    assert_equivariant(layer, [(_features(5, lmax, 6), sh_rep(lmax, -2))], sh_rep(lmax, -2), dtype=dtype)
+    assert_equivariant(
+        layer, [(_features(5, lmax, 6), sh_rep(lmax, -2))], sh_rep(lmax, -2), dtype=dtype
+    )
 
 
 def test_grid_feed_forward_silu_error_is_aliasing_only():
@@ -190,8 +203,12 @@ def test_so2_convolution(dtype, lmax, mmax):
     with torch.no_grad():
         conv.bias_m0.normal_()
     x, v = _features(9, lmax, 6), torch.randn(9, 3, dtype=torch.float64)
-    assert_equivariant(_global_so2(conv, lay), [(x, sh_rep(lmax, -2)), (v, VECTORS)],
-                       [sh_rep(lmax, -2), INVARIANT], dtype=dtype)
+    assert_equivariant(
+        _global_so2(conv, lay),
+        [(x, sh_rep(lmax, -2)), (v, VECTORS)],
+        [sh_rep(lmax, -2), INVARIANT],
+        dtype=dtype,
+    )
 
 
 def test_so2_convolution_matches_complex_form():
@@ -213,20 +230,36 @@ def test_so2_convolution_matches_complex_form():
 @pytest.mark.parametrize("lmax,mmax", DEGREES)
 def test_edge_separable_activation(lmax, mmax):
     lay = EdgeLayout(lmax, mmax)
-    act = SeparableS2Activation(lmax, mmax, 5, activation="quadratic", grid_order=2, edge=True).double()
+    act = SeparableS2Activation(
+        lmax, mmax, 5, activation="quadratic", grid_order=2, edge=True
+    ).double()
 
     def fn(x, v, s):
         d = edge_wigner(v, lay)
         return torch.bmm(d.transpose(1, 2), act(torch.bmm(d, x), s))
 
-    x, v, s = _features(8, lmax, 5), torch.randn(8, 3, dtype=torch.float64), torch.randn(8, 5, dtype=torch.float64)
+    x, v, s = (
+        _features(8, lmax, 5),
+        torch.randn(8, 3, dtype=torch.float64),
+        torch.randn(8, 5, dtype=torch.float64),
+    )
     assert_equivariant(fn, [(x, sh_rep(lmax, -2)), (v, VECTORS), (s, INVARIANT)], sh_rep(lmax, -2))
 
 
 def _attention(lmax, mmax, c=6, out=5):
     return EquivariantGraphAttention(
-        lmax, mmax, c, out, hidden_channels=6, num_heads=2, alpha_channels=4, value_channels=3,
-        edge_channels=8, num_radial_basis=16, activation="quadratic", grid_order=2,
+        lmax,
+        mmax,
+        c,
+        out,
+        hidden_channels=6,
+        num_heads=2,
+        alpha_channels=4,
+        value_channels=3,
+        edge_channels=8,
+        num_radial_basis=16,
+        activation="quadratic",
+        grid_order=2,
     )
 
 
@@ -238,8 +271,12 @@ def test_attention(dtype, lmax, mmax):
     lay = att.layout
     p, _ = _cloud(40)
     x = _features(40, lmax, 6)
-    assert_equivariant(lambda p, x: att(x, x, _edges(p, lay)), [(p, POINTS), (x, sh_rep(lmax, -2))],
-                       sh_rep(lmax, -2), dtype=dtype)
+    assert_equivariant(
+        lambda p, x: att(x, x, _edges(p, lay)),
+        [(p, POINTS), (x, sh_rep(lmax, -2))],
+        sh_rep(lmax, -2),
+        dtype=dtype,
+    )
 
 
 def test_attention_bipartite_and_chunking():
@@ -267,33 +304,70 @@ def test_attention_bf16_error_is_bounded():
     att.edge_dtype = torch.bfloat16
     p, _ = _cloud(40)
     x = _features(40, 3, 6)
-    err = assert_equivariant(lambda p, x: att(x, x, _edges(p, att.layout)), [(p, POINTS), (x, sh_rep(3, -2))],
-                             sh_rep(3, -2), dtype=torch.float32, tolerance=5e-2)
+    err = assert_equivariant(
+        lambda p, x: att(x, x, _edges(p, att.layout)),
+        [(p, POINTS), (x, sh_rep(3, -2))],
+        sh_rep(3, -2),
+        dtype=torch.float32,
+        tolerance=5e-2,
+    )
     assert err < 5e-2
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_transformer_block(dtype):
     torch.manual_seed(0)
-    blk = TransformerBlock(
-        3, 2, 6, ffn_hidden_channels=12, activation="quadratic", ffn_grid_order=4, drop_path=0.0, norm_eps=1e-5,
-        hidden_channels=6, num_heads=2, alpha_channels=4, value_channels=3, edge_channels=8, num_radial_basis=16,
-        grid_order=2,
-    ).to(dtype).eval()
+    blk = (
+        TransformerBlock(
+            3,
+            2,
+            6,
+            ffn_hidden_channels=12,
+            activation="quadratic",
+            ffn_grid_order=4,
+            drop_path=0.0,
+            norm_eps=1e-5,
+            hidden_channels=6,
+            num_heads=2,
+            alpha_channels=4,
+            value_channels=3,
+            edge_channels=8,
+            num_radial_basis=16,
+            grid_order=2,
+        )
+        .to(dtype)
+        .eval()
+    )
     p, _ = _cloud(30)
     x = _features(30, 3, 6)
     b = torch.zeros(30, dtype=torch.long)
-    assert_equivariant(lambda p, x: blk(x, x, _edges(p, blk.attention.layout), b, 1),
-                       [(p, POINTS), (x, sh_rep(3, -2))], sh_rep(3, -2), dtype=dtype)
+    assert_equivariant(
+        lambda p, x: blk(x, x, _edges(p, blk.attention.layout), b, 1),
+        [(p, POINTS), (x, sh_rep(3, -2))],
+        sh_rep(3, -2),
+        dtype=dtype,
+    )
 
 
 def test_reprs_state_degrees_and_channels():
     mods = [
-        SO3Linear(2, 3, 4), EquivariantRMSNorm(2, 3), SO2Convolution(3, 2, 4, 5),
+        SO3Linear(2, 3, 4),
+        EquivariantRMSNorm(2, 3),
+        SO2Convolution(3, 2, 4, 5),
         SeparableS2Activation(3, 2, 4, activation="quadratic", grid_order=2, edge=True),
-        GridFeedForward(2, 3, 6, activation="quadratic", grid_order=4), _attention(3, 2),
+        GridFeedForward(2, 3, 6, activation="quadratic", grid_order=4),
+        _attention(3, 2),
     ]
     for m in mods:
         r = m.extra_repr()
         assert "lmax=" in r and "channels" in r, r
     assert "mmax=2" in SO2Convolution(3, 2, 4, 5).extra_repr()
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_feed_forward_without_grid_mlp(dtype):
+    layer = GridFeedForward(3, 6, 12, activation="quadratic", grid_order=2, grid_mlp=False).to(
+        dtype
+    )
+    assert layer.grid_weight is None
+    assert_equivariant(layer, [(_features(5, 3, 6), sh_rep(3, -2))], sh_rep(3, -2), dtype=dtype)

@@ -6,13 +6,12 @@ import json
 
 import pytest
 import torch
-from safetensors import safe_open
-from safetensors.torch import save_file
-
 from orbitgrasp.model.benchmarks.network import synthetic_neighbourhoods
 from orbitgrasp.model.config import get_preset
 from orbitgrasp.model.network import GraspQualityNet
 from orbitgrasp.model.weights import WeightsError, load_weights, save_weights, sha256_file
+from safetensors import safe_open
+from safetensors.torch import save_file
 
 
 @pytest.fixture
@@ -47,7 +46,7 @@ def test_reserved_metadata_refused(tmp_path, model):
 
 def _rewrite(src, dst, *, tensors=None, meta=None):
     with safe_open(str(src), framework="pt") as f:
-        t = {k: f.get_tensor(k) for k in f.keys()}
+        t = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open is not a dict)
         m = dict(f.metadata())
     t = tensors(t) if tensors else t
     m = meta(m) if meta else m
@@ -58,12 +57,30 @@ def _rewrite(src, dst, *, tensors=None, meta=None):
 def test_refusals(tmp_path, model):
     good = save_weights(model, tmp_path / "good.safetensors")
     with pytest.raises(WeightsError, match="unexpected tensors"):
-        load_weights(_rewrite(good, tmp_path / "a.safetensors", tensors=lambda t: {**t, "extra.weight": torch.zeros(1)}))
+        load_weights(
+            _rewrite(
+                good,
+                tmp_path / "a.safetensors",
+                tensors=lambda t: {**t, "extra.weight": torch.zeros(1)},
+            )
+        )
     first = next(iter(model.state_dict()))
     with pytest.raises(WeightsError, match="missing tensors"):
-        load_weights(_rewrite(good, tmp_path / "b.safetensors", tensors=lambda t: {k: v for k, v in t.items() if k != first}))
+        load_weights(
+            _rewrite(
+                good,
+                tmp_path / "b.safetensors",
+                tensors=lambda t: {k: v for k, v in t.items() if k != first},
+            )
+        )
     with pytest.raises(WeightsError, match="shape mismatch"):
-        load_weights(_rewrite(good, tmp_path / "c.safetensors", tensors=lambda t: {**t, first: torch.zeros(3, 3, 3)}))
+        load_weights(
+            _rewrite(
+                good,
+                tmp_path / "c.safetensors",
+                tensors=lambda t: {**t, first: torch.zeros(3, 3, 3)},
+            )
+        )
 
     def bad_cfg(m):
         cfg = json.loads(m["config"])
@@ -73,9 +90,16 @@ def test_refusals(tmp_path, model):
     with pytest.raises(WeightsError, match="bogus"):
         load_weights(_rewrite(good, tmp_path / "d.safetensors", meta=bad_cfg))
     with pytest.raises(WeightsError, match="not an"):
-        load_weights(_rewrite(good, tmp_path / "e.safetensors", meta=lambda m: {**m, "format": "other"}))
-    other = GraspQualityNet(get_preset("tiny").replace(sphere_channels=12))
-    path = save_weights(other, tmp_path / "f.safetensors")
+        load_weights(
+            _rewrite(good, tmp_path / "e.safetensors", meta=lambda m: {**m, "format": "other"})
+        )
+    # a config that disagrees with the stored tensors (12 channels stored, 8 declared)
+    other = save_weights(
+        GraspQualityNet(get_preset("tiny").replace(sphere_channels=12)), tmp_path / "f.safetensors"
+    )
+
+    def declare_8(m):
+        return {**m, "config": json.dumps({**json.loads(m["config"]), "sphere_channels": 8})}
+
     with pytest.raises(WeightsError, match="shape mismatch"):
-        load_weights(_rewrite(path, tmp_path / "g.safetensors", meta=lambda m: {**m, "config": json.dumps(
-            json.loads(_rewrite.__globals__["json"].dumps(json.loads(m["config"]) | {"sphere_channels": 8})))}))
+        load_weights(_rewrite(other, tmp_path / "g.safetensors", meta=declare_8))

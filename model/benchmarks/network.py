@@ -33,14 +33,16 @@ from ..cloud import farthest_point_sampling, knn
 from ..config import DEFAULT_PRESET, PRESETS, get_preset
 from ..network import GraspQualityNet, configure_cpu_allocator
 
-__all__ = ["main", "synthetic_scene", "synthetic_neighbourhoods", "ROOFLINE_GFLOPS"]
+__all__ = ["ROOFLINE_GFLOPS", "main", "synthetic_neighbourhoods", "synthetic_scene"]
 
 #: Measured matmul rooflines of the project's 2-core CPU (machine notes), GFLOP/s.
 ROOFLINE_GFLOPS = {"fp32": 170.0, "bf16": 450.0}
 
 
 # --------------------------------------------------------------------------- inputs
-def synthetic_scene(seed: int = 0, *, voxel: float = 0.0055, objects: int = 5, dtype: torch.dtype = torch.float32):
+def synthetic_scene(
+    seed: int = 0, *, voxel: float = 0.0055, objects: int = 5, dtype: torch.dtype = torch.float32
+):
     """A tabletop scene: the table (0.3 m square, z = 0) and boxes, cylinders, spheres on it.
 
     Surface samples with exact outward normals, voxel-downsampled (first sample per
@@ -85,7 +87,14 @@ def synthetic_scene(seed: int = 0, *, voxel: float = 0.0055, objects: int = 5, d
             p = loc * size
             p[:, 2] += size[2] / 2
             yaw = u(1)[0] * 2 * math.pi
-            rot = torch.tensor([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1.0]], dtype=f64)
+            rot = torch.tensor(
+                [
+                    [math.cos(yaw), -math.sin(yaw), 0],
+                    [math.sin(yaw), math.cos(yaw), 0],
+                    [0, 0, 1.0],
+                ],
+                dtype=f64,
+            )
             p, q = p @ rot.T + c, q @ rot.T
         pts.append(p)
         nrm.append(q)
@@ -98,7 +107,9 @@ def synthetic_scene(seed: int = 0, *, voxel: float = 0.0055, objects: int = 5, d
     return p[first].to(dtype), q[first].to(dtype)
 
 
-def synthetic_neighbourhoods(k: int, points: int = 800, *, seed: int = 0, dtype: torch.dtype = torch.float32):
+def synthetic_neighbourhoods(
+    k: int, points: int = 800, *, seed: int = 0, dtype: torch.dtype = torch.float32
+):
     """``k`` neighbourhoods of ``points`` points each as a ragged batch.
 
     Centres: FPS over the object points (above the table) of :func:`synthetic_scene`;
@@ -158,7 +169,17 @@ def _timed(fn: Callable[[], object], device: torch.device, repeat: int) -> tuple
     return best, _peak_mb(device)
 
 
-def measure(preset: str, k: int, points: int, *, device: str, dtype: str, repeat: int, backward: bool) -> dict:
+def measure(
+    preset: str,
+    k: int,
+    points: int,
+    *,
+    device: str,
+    dtype: str,
+    repeat: int,
+    backward: bool,
+    checkpoint: bool = True,
+) -> dict:
     """One benchmark record (the keys of ``--json``)."""
     dev = torch.device(device)
     torch.manual_seed(0)
@@ -177,13 +198,24 @@ def measure(preset: str, k: int, points: int, *, device: str, dtype: str, repeat
 
         fwd, peak_fwd = _timed(infer, dev, repeat)
     rec = {
-        "preset": preset, "params": model.num_parameters(), "flops_forward": flops, "forward_s": fwd,
-        "forward_backward_s": None, "peak_mem_mb": peak_fwd, "k": k, "points": points,
-        "device": dev.type, "dtype": dtype, "edges": edges, "gflops_per_s": flops / fwd / 1e9,
+        "preset": preset,
+        "params": model.num_parameters(),
+        "flops_forward": flops,
+        "forward_s": fwd,
+        "forward_backward_s": None,
+        "peak_mem_mb": peak_fwd,
+        "k": k,
+        "points": points,
+        "device": dev.type,
+        "dtype": dtype,
+        "edges": edges,
+        "gflops_per_s": flops / fwd / 1e9,
         "threads": torch.get_num_threads(),
     }
     if backward:
         model.train()
+        model.set_checkpointing(checkpoint)
+        rec["checkpointing"] = checkpoint
 
         def step():
             model.zero_grad(set_to_none=True)
@@ -205,7 +237,7 @@ def so2_component(preset: str, points: int, *, device: str, dtype: str, repeat: 
     model = GraspQualityNet(cfg).to(dev).eval()
     att = model.down[0][0].attention
     cd = torch.bfloat16 if dtype == "bf16" else torch.float32
-    p, n, b = (t.to(dev) for t in synthetic_neighbourhoods(1, points))
+    p, _, b = (t.to(dev) for t in synthetic_neighbourhoods(1, points))
     with torch.no_grad():
         graph = model.build_graph(p, b, 1)
         edges = graph.within[0]
@@ -219,14 +251,18 @@ def so2_component(preset: str, points: int, *, device: str, dtype: str, repeat: 
         def ours():
             for e0, e1, d0, d1 in pad.chunks:
                 src, dst = pad.src[e0:e1], pad.dst_local[e0:e1].clamp_max(d1 - d0 - 1) + d0
-                msg = torch.bmm(wig[e0:e1], torch.cat([x.index_select(0, src), x.index_select(0, dst)], -1))
+                msg = torch.bmm(
+                    wig[e0:e1], torch.cat([x.index_select(0, src), x.index_select(0, dst)], -1)
+                )
                 rad = att._radial_weights(rbf[e0:e1], prep).view(e1 - e0, lay.num_kept, -1)
                 att.conv1(msg, rad, prep["w1"])
 
         full = wigner_D(edge_frames(edges.vectors), cfg.lmax).to(cd)
         conv = att.conv1
         kept = torch.tensor(lay.kept_index, device=dev)
-        rad_full = att._radial_weights(att.rbf(edges.length).to(cd), prep).view(-1, lay.num_kept, 2 * cfg.sphere_channels)
+        rad_full = att._radial_weights(att.rbf(edges.length).to(cd), prep).view(
+            -1, lay.num_kept, 2 * cfg.sphere_channels
+        )
         w0 = conv.weight_m0.to(cd)
         wr = [w.to(cd) for w in conv.weight_real]
         wi = [w.to(cd) for w in conv.weight_imag]
@@ -245,14 +281,27 @@ def so2_component(preset: str, points: int, *, device: str, dtype: str, repeat: 
             return out
 
         n_e = edges.num_edges
-        flops = conv.flops(n_e) + n_e * lay.rotation_flops(2 * cfg.sphere_channels) + att.radial.flops(n_e)
+        flops = (
+            conv.flops(n_e)
+            + n_e * lay.rotation_flops(2 * cfg.sphere_channels)
+            + att.radial.flops(n_e)
+        )
         t_ours, _ = _timed(ours, dev, repeat)
         t_naive, _ = _timed(naive, dev, max(1, repeat // 2))
     roof = ROOFLINE_GFLOPS[dtype]
     return {
-        "component": "so2", "preset": preset, "points": points, "edges": n_e, "dtype": dtype, "flops": flops,
-        "ours_s": t_ours, "ours_gflops_per_s": flops / t_ours / 1e9, "ours_roofline_frac": flops / t_ours / 1e9 / roof,
-        "naive_s": t_naive, "naive_gflops_per_s": flops / t_naive / 1e9, "roofline_gflops_per_s": roof,
+        "component": "so2",
+        "preset": preset,
+        "points": points,
+        "edges": n_e,
+        "dtype": dtype,
+        "flops": flops,
+        "ours_s": t_ours,
+        "ours_gflops_per_s": flops / t_ours / 1e9,
+        "ours_roofline_frac": flops / t_ours / 1e9 / roof,
+        "naive_s": t_naive,
+        "naive_gflops_per_s": flops / t_naive / 1e9,
+        "roofline_gflops_per_s": roof,
     }
 
 
@@ -268,46 +317,103 @@ def scene_pass(preset: str, *, device: str, dtype: str, repeat: int) -> dict:
         graph = model.build_graph(p - p.mean(0), b, 1)
         flops = model.flops(graph)
         t, peak = _timed(lambda: model(p, n, b), dev, repeat)
-    return {"component": "scene", "preset": preset, "points": int(p.shape[0]), "dtype": dtype, "flops_forward": flops,
-            "forward_s": t, "gflops_per_s": flops / t / 1e9, "peak_mem_mb": peak}
+    return {
+        "component": "scene",
+        "preset": preset,
+        "points": int(p.shape[0]),
+        "dtype": dtype,
+        "flops_forward": flops,
+        "forward_s": t,
+        "gflops_per_s": flops / t / 1e9,
+        "peak_mem_mb": peak,
+    }
 
 
 # --------------------------------------------------------------------------- CLI
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="orbitgrasp bench", description=__doc__.split("\n")[0])
-    ap.add_argument("--preset", action="append", help=f"preset name (repeatable, or 'all'); default {DEFAULT_PRESET}")
+    ap.add_argument(
+        "--preset",
+        action="append",
+        help=f"preset name (repeatable, or 'all'); default {DEFAULT_PRESET}",
+    )
     ap.add_argument("--k", type=int, help="neighbourhoods per pass (default: 1 and 10)")
-    ap.add_argument("--points", type=int, default=800, help="points per neighbourhood (default 800)")
+    ap.add_argument(
+        "--points", type=int, default=800, help="points per neighbourhood (default 800)"
+    )
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    ap.add_argument("--dtype", default="bf16", choices=["fp32", "bf16"], help="dtype of the per-edge computation")
+    ap.add_argument(
+        "--dtype",
+        default="bf16",
+        choices=["fp32", "bf16"],
+        help="dtype of the per-edge computation",
+    )
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
-    ap.add_argument("--repeat", type=int, default=3, help="timed calls per measurement (best is reported)")
-    ap.add_argument("--no-backward", action="store_true", help="skip the forward+backward measurement")
-    ap.add_argument("--component", choices=["so2"], help="time one component instead of the network")
-    ap.add_argument("--scene", action="store_true", help="also time the whole synthetic scene in one pass")
+    ap.add_argument(
+        "--repeat", type=int, default=3, help="timed calls per measurement (best is reported)"
+    )
+    ap.add_argument(
+        "--no-backward", action="store_true", help="skip the forward+backward measurement"
+    )
+    ap.add_argument(
+        "--no-checkpoint",
+        action="store_true",
+        help="training step without recomputing edge chunks (faster where memory allows, much more memory)",
+    )
+    ap.add_argument(
+        "--component", choices=["so2"], help="time one component instead of the network"
+    )
+    ap.add_argument(
+        "--scene", action="store_true", help="also time the whole synthetic scene in one pass"
+    )
     ap.add_argument("--json", action="store_true", help="one JSON object per line")
-    ap.add_argument("--list", action="store_true", help="list the presets with their parameter counts")
+    ap.add_argument(
+        "--no-tune-malloc",
+        action="store_true",
+        help="skip configure_cpu_allocator() (glibc defaults: lower peak RSS, slower on CPU)",
+    )
+    ap.add_argument(
+        "--in-process",
+        action="store_true",
+        help="measure every preset and k in this process (default on CPU: one child process each, "
+        "so that each peak-memory figure is its own)",
+    )
+    ap.add_argument(
+        "--list", action="store_true", help="list the presets with their parameter counts"
+    )
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     torch.set_num_threads(args.threads)
-    if args.device == "cpu":
+    if args.device == "cpu" and not args.no_tune_malloc:
         configure_cpu_allocator()
-    elif not torch.cuda.is_available():
+    elif args.device == "cuda" and not torch.cuda.is_available():
         print("error: --device cuda but CUDA is not available", file=sys.stderr)
         return 2
     if args.list:
         for name, cfg in PRESETS.items():
             params = GraspQualityNet(cfg).num_parameters()
             if args.json:
-                print(json.dumps({"preset": name, "params": params, "default": name == DEFAULT_PRESET, "lmax": cfg.lmax,
-                                  "mmax": cfg.mmax, "channels": cfg.sphere_channels}))
+                print(
+                    json.dumps(
+                        {
+                            "preset": name,
+                            "params": params,
+                            "default": name == DEFAULT_PRESET,
+                            "lmax": cfg.lmax,
+                            "mmax": cfg.mmax,
+                            "channels": cfg.sphere_channels,
+                        }
+                    )
+                )
             else:
                 mark = "  (default)" if name == DEFAULT_PRESET else ""
-                print(f"{name:12s} {params / 1e6:7.2f} M params  lmax={cfg.lmax} mmax={cfg.mmax} "
-                      f"C={cfg.sphere_channels} blocks={cfg.num_attention_blocks}{mark}")
+                print(
+                    f"{name:12s} {params / 1e6:7.2f} M params  lmax={cfg.lmax} mmax={cfg.mmax} "
+                    f"C={cfg.sphere_channels} blocks={cfg.num_attention_blocks}{mark}"
+                )
         return 0
     presets = args.preset or [DEFAULT_PRESET]
     if "all" in presets:
@@ -318,35 +424,106 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     if not args.json:
-        print(f"# device={args.device} dtype={args.dtype} threads={torch.get_num_threads()} load(1 min)={load:.2f}")
+        print(
+            f"# device={args.device} dtype={args.dtype} threads={torch.get_num_threads()} load(1 min)={load:.2f}"
+        )
+    ks = [args.k] if args.k else [1, 10]
+    if (
+        args.device == "cpu"
+        and not args.in_process
+        and args.component is None
+        and len(presets) * len(ks) > 1
+    ):
+        return _run_isolated(argv if argv is not None else sys.argv[1:], presets, ks)
     for name in presets:
         if args.component == "so2":
-            rec = so2_component(name, args.points, device=args.device, dtype=args.dtype, repeat=args.repeat)
+            rec = so2_component(
+                name, args.points, device=args.device, dtype=args.dtype, repeat=args.repeat
+            )
             if args.json:
                 print(json.dumps(rec))
             else:
-                print(f"{name}: SO(2) conv, {rec['edges']} edges, {rec['flops'] / 1e9:.2f} GFLOP: ours {rec['ours_s'] * 1e3:.1f} ms "
-                      f"({rec['ours_gflops_per_s']:.0f} GFLOP/s, {100 * rec['ours_roofline_frac']:.0f}% of the {args.dtype} "
-                      f"roofline {rec['roofline_gflops_per_s']:.0f}); straightforward {rec['naive_s'] * 1e3:.1f} ms "
-                      f"({rec['naive_gflops_per_s']:.0f} GFLOP/s)")
+                print(
+                    f"{name}: SO(2) conv, {rec['edges']} edges, {rec['flops'] / 1e9:.2f} GFLOP: ours {rec['ours_s'] * 1e3:.1f} ms "
+                    f"({rec['ours_gflops_per_s']:.0f} GFLOP/s, {100 * rec['ours_roofline_frac']:.0f}% of the {args.dtype} "
+                    f"roofline {rec['roofline_gflops_per_s']:.0f}); straightforward {rec['naive_s'] * 1e3:.1f} ms "
+                    f"({rec['naive_gflops_per_s']:.0f} GFLOP/s)"
+                )
             continue
-        for k in [args.k] if args.k else [1, 10]:
-            rec = measure(name, k, args.points, device=args.device, dtype=args.dtype, repeat=args.repeat,
-                          backward=not args.no_backward and k == 1 or (not args.no_backward and args.k is not None))
+        for k in ks:
+            rec = measure(
+                name,
+                k,
+                args.points,
+                device=args.device,
+                dtype=args.dtype,
+                repeat=args.repeat,
+                backward=not args.no_backward and (k == 1 or args.k is not None),
+                checkpoint=not args.no_checkpoint,
+            )
             if args.json:
                 print(json.dumps(rec))
             else:
                 fb = rec["forward_backward_s"]
-                fbs = f"{fb:.3f} s (peak {rec['peak_mem_train_mb']:.0f} MB)" if fb is not None else "-"
-                print(f"{name:10s} k={k:<3d} params={rec['params'] / 1e6:.2f}M edges={rec['edges']} "
-                      f"fwd={rec['forward_s']:.3f} s {rec['flops_forward'] / 1e9:.1f} GFLOP "
-                      f"({rec['gflops_per_s']:.0f} GFLOP/s) peak={rec['peak_mem_mb']:.0f} MB  fwd+bwd={fbs}")
+                fbs = (
+                    f"{fb:.3f} s (peak {rec['peak_mem_train_mb']:.0f} MB)"
+                    if fb is not None
+                    else "-"
+                )
+                print(
+                    f"{name:10s} k={k:<3d} params={rec['params'] / 1e6:.2f}M edges={rec['edges']} "
+                    f"fwd={rec['forward_s']:.3f} s {rec['flops_forward'] / 1e9:.1f} GFLOP "
+                    f"({rec['gflops_per_s']:.0f} GFLOP/s) peak={rec['peak_mem_mb']:.0f} MB  fwd+bwd={fbs}"
+                )
             sys.stdout.flush()
         if args.scene:
             rec = scene_pass(name, device=args.device, dtype=args.dtype, repeat=args.repeat)
-            print(json.dumps(rec) if args.json else
-                  f"{name:10s} scene {rec['points']} points in one pass: {rec['forward_s']:.3f} s "
-                  f"({rec['gflops_per_s']:.0f} GFLOP/s) peak={rec['peak_mem_mb']:.0f} MB")
+            print(
+                json.dumps(rec)
+                if args.json
+                else f"{name:10s} scene {rec['points']} points in one pass: {rec['forward_s']:.3f} s "
+                f"({rec['gflops_per_s']:.0f} GFLOP/s) peak={rec['peak_mem_mb']:.0f} MB"
+            )
+    return 0
+
+
+def _run_isolated(argv: list[str], presets: list[str], ks: list[int]) -> int:
+    """Re-run this command once per (preset, k) in a child process (clean peak RSS each)."""
+    import subprocess
+
+    base, skip = [], False
+    for i, a in enumerate(argv):  # drop --preset/--k (and their values); children get one of each
+        if skip:
+            skip = False
+            continue
+        if a in ("--preset", "--k"):
+            skip = True
+            continue
+        if a.startswith(("--preset=", "--k=")):
+            continue
+        base.append(a)
+    scene = "--scene" in base
+    base = [a for a in base if a != "--scene"]
+    for name in presets:
+        for j, k in enumerate(ks):
+            extra = ["--scene"] if scene and j == len(ks) - 1 else []
+            cmd = [
+                sys.executable,
+                "-m",
+                "orbitgrasp.model.benchmarks.network",
+                *base,
+                "--in-process",
+                "--preset",
+                name,
+                "--k",
+                str(k),
+                *extra,
+            ]
+            if k != 1 and "--no-backward" not in base:
+                cmd.append("--no-backward")
+            rc = subprocess.call(cmd)
+            if rc:
+                return rc
     return 0
 
 

@@ -13,7 +13,9 @@ edge frame, m-major). Index 0 is ``(l, m) = (0, 0)`` in both layouts.
   polynomial, so with the grid of :func:`exact_grid_shape` (order 2) the projection is
   exact and the layer is exactly equivariant (float64 to rounding). The default.
 - ``"silu"``: as in EquiFormerV2. Not band-limited: equivariant only up to the grid's
-  aliasing error (order 2 grid: ~1e-1; see the tests for the measured figures).
+  aliasing error, which falls with the grid order (measured for one layer on unit-variance
+  coefficients, L = 3: 4e-1 on a 4 x 7 grid, 8e-3 on 8 x 15, 3e-5 on 16 x 31; for the
+  whole untrained ``cpu-l2m2`` network on 800 points, float64: 4.5e-3).
 """
 
 from __future__ import annotations
@@ -24,7 +26,14 @@ from torch import Tensor, nn
 
 from ._grid import S2Grid
 
-__all__ = ["ACTIVATIONS", "grid_activation", "prescale", "prescaled_activation", "SeparableS2Activation", "SmoothLeakyReLU"]
+__all__ = [
+    "ACTIVATIONS",
+    "SeparableS2Activation",
+    "SmoothLeakyReLU",
+    "grid_activation",
+    "prescale",
+    "prescaled_activation",
+]
 
 ACTIVATIONS = ("quadratic", "silu")
 
@@ -43,11 +52,25 @@ def prescale(kind: str) -> float:
     return 0.5 if kind == "quadratic" else 1.0
 
 
+class _PrescaledQuadratic(torch.autograd.Function):
+    """``v + v^2`` with a one-pass backward ``g (1 + 2 v)`` (autograd's addcmul needs four)."""
+
+    @staticmethod
+    def forward(ctx, v: Tensor) -> Tensor:
+        ctx.save_for_backward(v)
+        return torch.addcmul(v, v, v)
+
+    @staticmethod
+    def backward(ctx, g: Tensor) -> Tensor:
+        (v,) = ctx.saved_tensors
+        return torch.addcmul(g, g, v, value=2.0)
+
+
 def prescaled_activation(v: Tensor, kind: str) -> Tensor:
     """``sigma(x)`` given ``v = prescale(kind) * x``: for ``quadratic``, ``x/2 + x^2/4 = v + v^2``
-    (one fused ``addcmul``); for ``silu``, ``silu(v)``."""
+    (one fused ``addcmul``, custom backward); for ``silu``, ``silu(v)``."""
     if kind == "quadratic":
-        return torch.addcmul(v, v, v)
+        return _PrescaledQuadratic.apply(v) if v.requires_grad else torch.addcmul(v, v, v)
     return grid_activation(v, kind)
 
 
@@ -69,7 +92,9 @@ class SmoothLeakyReLU(nn.Module):
 class SeparableS2Activation(nn.Module):
     """``(x (..., n, C), gates (..., C)) -> (..., n, C)``; see the module doc."""
 
-    def __init__(self, lmax: int, mmax: int, channels: int, *, activation: str, grid_order: int, edge: bool) -> None:
+    def __init__(
+        self, lmax: int, mmax: int, channels: int, *, activation: str, grid_order: int, edge: bool
+    ) -> None:
         super().__init__()
         if activation not in ACTIVATIONS:
             raise ValueError(f"unknown grid activation {activation!r}; choose one of {ACTIVATIONS}")
@@ -84,8 +109,12 @@ class SeparableS2Activation(nn.Module):
 
     def prepared(self, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
         """``(prescale * to_grid, from_grid without the l = 0 row)`` in ``dtype``."""
-        to_g, from_g = self.grid.matrices(torch.float64 if dtype == torch.float64 else torch.float32)
+        to_g, from_g = self.grid.matrices(
+            torch.float64 if dtype == torch.float64 else torch.float32
+        )
         return (to_g * prescale(self.activation)).to(dtype), from_g[1:].contiguous().to(dtype)
 
     def extra_repr(self) -> str:
-        return f"lmax={self.lmax}, mmax={self.mmax}, channels={self.channels}, sigma={self.activation}"
+        return (
+            f"lmax={self.lmax}, mmax={self.mmax}, channels={self.channels}, sigma={self.activation}"
+        )

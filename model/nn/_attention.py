@@ -28,16 +28,21 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from ._activation import SeparableS2Activation, SmoothLeakyReLU, prescaled_activation
 from ._drop import EquivariantDropout
 from ._graph import EdgeSet
-from ._layout import EdgeLayout
+from ._layout import EdgeLayout, edge_wigner
 from ._linear import SO3Linear
 from ._radial import GaussianBasis, RadialMLP
 from ._so2_conv import SO2Convolution
 
 __all__ = ["EquivariantGraphAttention"]
+
+
+#: Largest radial-basis table (edges x basis functions) kept per edge set (64 Mi: 128 MiB in bf16).
+RBF_CACHE_ENTRIES = 1 << 26
 
 
 def _activation_(v: Tensor, kind: str) -> Tensor:
@@ -72,13 +77,20 @@ class EquivariantGraphAttention(nn.Module):
         self.layout = EdgeLayout(lmax, mmax)
         self.lmax, self.mmax, self.channels, self.out_channels = lmax, mmax, channels, out_channels
         self.hidden, self.heads, self.alpha_channels, self.value_channels = (
-            hidden_channels, num_heads, alpha_channels, value_channels,
+            hidden_channels,
+            num_heads,
+            alpha_channels,
+            value_channels,
         )
         c_in = 2 * channels
         self.rbf = GaussianBasis(num_radial_basis)
         self.radial = RadialMLP(num_radial_basis, edge_channels, self.layout.radial_size * c_in)
         self.conv1 = SO2Convolution(
-            lmax, mmax, c_in, hidden_channels, extra_m0_channels=num_heads * alpha_channels + hidden_channels
+            lmax,
+            mmax,
+            c_in,
+            hidden_channels,
+            extra_m0_channels=num_heads * alpha_channels + hidden_channels,
         )
         self.alpha_norm = nn.LayerNorm(alpha_channels)
         self.alpha_act = SmoothLeakyReLU(0.2)
@@ -87,7 +99,9 @@ class EquivariantGraphAttention(nn.Module):
         self.activation = SeparableS2Activation(
             lmax, mmax, hidden_channels, activation=activation, grid_order=grid_order, edge=True
         )
-        self.conv2 = SO2Convolution(lmax, mmax, hidden_channels, num_heads * value_channels, bias=False)
+        self.conv2 = SO2Convolution(
+            lmax, mmax, hidden_channels, num_heads * value_channels, bias=False
+        )
         self.proj = SO3Linear(lmax, num_heads * value_channels, out_channels)
         self.proj_dropout = EquivariantDropout(projection_dropout)
         # Column map of the radial MLP's last layer onto the kept layout: +m and -m share weights.
@@ -100,12 +114,17 @@ class EquivariantGraphAttention(nn.Module):
         #: dtype of the per-edge computation (``None``: the input's). ``torch.bfloat16`` runs the
         #: edge matmuls on AMX; softmax and the sum over edges stay in the input dtype.
         self.edge_dtype: torch.dtype | None = None
+        #: dtype of the edge sphere-grid activation (``None``: float32, or float64 for float64 inputs).
+        self.grid_dtype: torch.dtype | None = None
+        #: recompute each edge chunk in the backward pass (training memory: node features only).
+        self.checkpoint = False
 
     def _prepare(self, dtype: torch.dtype) -> dict:
         """Weights cast (and fused) once per forward, reused by every edge chunk."""
         net = self.radial.net
         last = net[-1]
-        act_to, act_from = self.activation.prepared(dtype)
+        gd = torch.float64 if dtype == torch.float64 else (self.grid_dtype or torch.float32)
+        act_to, act_from = self.activation.prepared(gd)
         act_from = torch.cat([act_from.new_zeros(1, act_from.shape[1]), act_from], 0)
         return {
             "l1": (net[0].weight.to(dtype), net[0].bias.to(dtype)),
@@ -113,8 +132,10 @@ class EquivariantGraphAttention(nn.Module):
             "l2": (net[3].weight.to(dtype), net[3].bias.to(dtype)),
             "n2": (net[4].weight.to(dtype), net[4].bias.to(dtype)),
             # last radial layer with columns repeated onto the kept layout (+m, -m share)
-            "l3": (last.weight.index_select(0, self.radial_columns).to(dtype),
-                   last.bias.index_select(0, self.radial_columns).to(dtype)),
+            "l3": (
+                last.weight.index_select(0, self.radial_columns).to(dtype),
+                last.bias.index_select(0, self.radial_columns).to(dtype),
+            ),
             "w1": self.conv1.fused_weights(dtype),
             "w2": self.conv2.fused_weights(dtype),
             "alpha_norm": (self.alpha_norm.weight.to(dtype), self.alpha_norm.bias.to(dtype)),
@@ -132,57 +153,95 @@ class EquivariantGraphAttention(nn.Module):
     def forward(self, x_src: Tensor, x_dst: Tensor, edges: EdgeSet) -> Tensor:
         out_dtype = x_dst.dtype
         dtype = self.edge_dtype or out_dtype
-        n_dst, k = x_dst.shape[0], x_dst.shape[1]
+        k = x_dst.shape[1]
         hv = self.heads * self.value_channels
         same = x_src is x_dst
         x_dst = x_dst.to(dtype)
         x_src = x_dst if same else x_src.to(dtype)
         prep = self._prepare(dtype)
         pad = edges.padded
-        wigner = edges.wigner_for(dtype)
-        rbf = edges.cached(("rbf", self.rbf.num_basis, dtype), lambda: self.rbf(pad.length).to(dtype))
+        wigner = edges.wigner_for(dtype) if edges.shared else None  # single-use sets: per chunk
+        if self.checkpoint and torch.is_grad_enabled():
+            # Recompute each chunk in the backward pass: saves only the chunk inputs.
+            run = lambda *a: checkpoint(self._chunk, *a, use_reentrant=False)
+        else:
+            run = self._chunk
+        # The radial basis is shared by the blocks on this edge set: stored while small, else per chunk.
+        rbf_all = None
+        if pad.length.shape[0] * self.rbf.num_basis <= RBF_CACHE_ENTRIES:
+            rbf_all = edges.cached(
+                ("rbf", self.rbf.num_basis, dtype), lambda: self.rbf(pad.length).to(dtype)
+            )
         pieces = [
-            self._chunk(x_src, x_dst, pad, wigner, rbf, e0, e1, d0, d1, prep, out_dtype)
+            run(x_src, x_dst, pad, wigner, rbf_all, e0, e1, d0, d1, prep, out_dtype)
             for e0, e1, d0, d1 in pad.chunks
         ]
-        agg = torch.cat(pieces, 0) if pieces else x_dst.new_zeros(0, k, hv, dtype=out_dtype)  # chunks tile 0..N_d
+        agg = (
+            torch.cat(pieces, 0) if pieces else x_dst.new_zeros(0, k, hv, dtype=out_dtype)
+        )  # chunks tile 0..N_d
         return self.proj_dropout(self.proj(agg))
 
-    def _chunk(self, x_src, x_dst, pad, wigner, rbf, e0, e1, d0, d1, prep, out_dtype) -> Tensor:
+    def _chunk(self, x_src, x_dst, pad, wigner, rbf_all, e0, e1, d0, d1, prep, out_dtype) -> Tensor:
         """One chunk of padded edges; targets ``d0:d1`` plus the dummy row ``d1 - d0`` (dropped)."""
         src = pad.src[e0:e1]
         dst_local = pad.dst_local[e0:e1]
-        d = wigner[e0:e1]  # (E, kept, K)
+        if wigner is not None:
+            d = wigner[e0:e1]  # (E, kept, K)
+        else:
+            d = edge_wigner(pad.vectors[e0:e1], self.layout).to(x_dst.dtype)
         e = src.shape[0]
         # 1. gather, rotate into the edge frame (kept orders only).
-        msg = torch.cat([x_src.index_select(0, src), x_dst.index_select(0, dst_local.clamp_max(d1 - d0 - 1) + d0)], dim=-1)
+        msg = torch.cat(
+            [
+                x_src.index_select(0, src),
+                x_dst.index_select(0, dst_local.clamp_max(d1 - d0 - 1) + d0),
+            ],
+            dim=-1,
+        )
         msg = torch.bmm(d, msg)  # (E, kept, 2C)
         # 2. SO(2) convolution with radial weights.
-        rad = self._radial_weights(rbf[e0:e1], prep).view(e, self.layout.num_kept, -1)
+        rbf = rbf_all[e0:e1] if rbf_all is not None else self.rbf(pad.length[e0:e1]).to(msg.dtype)
+        rad = self._radial_weights(rbf, prep).view(e, self.layout.num_kept, -1)
         hidden, extra = self.conv1(msg, rad, prep["w1"])
-        alpha = extra[:, : self.heads * self.alpha_channels].reshape(e, self.heads, self.alpha_channels)
+        alpha = extra[:, : self.heads * self.alpha_channels].reshape(
+            e, self.heads, self.alpha_channels
+        )
         gates = extra[:, self.heads * self.alpha_channels :]
         # 3. attention weights: softmax over each target's incoming edges (in float32 or better).
-        alpha = F.layer_norm(alpha, (self.alpha_channels,), *prep["alpha_norm"], eps=self.alpha_norm.eps)
+        alpha = F.layer_norm(
+            alpha, (self.alpha_channels,), *prep["alpha_norm"], eps=self.alpha_norm.eps
+        )
         logits = (self.alpha_act(alpha) * prep["alpha_dot"]).sum(-1)  # (E, heads)
         if logits.dtype not in (torch.float32, torch.float64):
             logits = logits.float()
         n = d1 - d0 + 1  # with the dummy target of the padding
         idx = dst_local[:, None].expand(-1, self.heads)
-        peak = logits.new_full((n, self.heads), float("-inf")).scatter_reduce(0, idx, logits, "amax", include_self=True)
+        peak = logits.new_full((n, self.heads), float("-inf")).scatter_reduce(
+            0, idx, logits, "amax", include_self=True
+        )
         w = torch.exp(logits - peak.index_select(0, dst_local))
         denom = logits.new_zeros(n, self.heads).index_add(0, dst_local, w)
         att = (w / denom.index_select(0, dst_local)).to(msg.dtype)
         att = F.dropout(att, self.attention_dropout, self.training)
         # 4. values: separable S^2 activation on the edge grid, second SO(2) convolution.
+        # The grid part runs in float32 at least: on CPU, bf16 elementwise ops and these small
+        # batched products are slower than float32 ones (measured), and it keeps sigma accurate.
         to_g, from_g = prep["grid"]
-        g = torch.matmul(to_g, hidden)
+        gd = to_g.dtype
+        g = torch.matmul(to_g, hidden.to(gd))
         grad = torch.is_grad_enabled()
-        g = prescaled_activation(g, self.activation.activation) if grad else _activation_(g, self.activation.activation)
+        g = (
+            prescaled_activation(g, self.activation.activation)
+            if grad
+            else _activation_(g, self.activation.activation)
+        )
         act = torch.matmul(from_g, g)  # row 0 (l = 0) is replaced by the gate path
-        act[:, 0] = F.silu(gates)
+        act[:, 0] = F.silu(gates.to(gd))
+        act = act.to(msg.dtype)
         value, _ = self.conv2(act, None, prep["w2"])  # (E, kept, heads V)
-        att = att.repeat_interleave(self.value_channels, dim=1)[:, None, :]  # (E, 1, heads V): contiguous broadcast
+        att = att.repeat_interleave(self.value_channels, dim=1)[
+            :, None, :
+        ]  # (E, 1, heads V): contiguous broadcast
         value = value * att if grad else value.mul_(att)
         # 5. back to the global frame and sum into the targets (accumulated in the output dtype).
         out = torch.bmm(d.transpose(1, 2), value).to(out_dtype)  # (E, K, heads V)

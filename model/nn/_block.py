@@ -28,18 +28,39 @@ class TransformerBlock(nn.Module):
     """See the module doc. ``attention_kwargs`` go to :class:`EquivariantGraphAttention`."""
 
     def __init__(
-        self, lmax: int, mmax: int, channels: int, *, ffn_hidden_channels: int, activation: str,
-        ffn_grid_order: int, drop_path: float, norm_eps: float, **attention_kwargs,
+        self,
+        lmax: int,
+        mmax: int,
+        channels: int,
+        *,
+        ffn_hidden_channels: int,
+        activation: str,
+        ffn_grid_order: int,
+        drop_path: float,
+        norm_eps: float,
+        ffn_grid_mlp: bool = True,
+        **attention_kwargs,
     ) -> None:
         super().__init__()
         self.lmax, self.mmax, self.channels = lmax, mmax, channels
         self.norm1 = EquivariantRMSNorm(lmax, channels, eps=norm_eps)
-        self.attention = EquivariantGraphAttention(lmax, mmax, channels, channels, activation=activation, **attention_kwargs)
+        self.attention = EquivariantGraphAttention(
+            lmax, mmax, channels, channels, activation=activation, **attention_kwargs
+        )
         self.norm2 = EquivariantRMSNorm(lmax, channels, eps=norm_eps)
-        self.ffn = GridFeedForward(lmax, channels, ffn_hidden_channels, activation=activation, grid_order=ffn_grid_order)
+        self.ffn = GridFeedForward(
+            lmax,
+            channels,
+            ffn_hidden_channels,
+            activation=activation,
+            grid_order=ffn_grid_order,
+            grid_mlp=ffn_grid_mlp,
+        )
         self.drop_path = DropPath(drop_path)
 
-    def forward(self, x_src: Tensor, x_dst: Tensor, edges: EdgeSet, batch_dst: Tensor, num_segments: int) -> Tensor:
+    def forward(
+        self, x_src: Tensor, x_dst: Tensor, edges: EdgeSet, batch_dst: Tensor, num_segments: int
+    ) -> Tensor:
         n_dst = self.norm1(x_dst)
         n_src = n_dst if x_src is x_dst else self.norm1(x_src)
         h = x_dst + self.drop_path(self.attention(n_src, n_dst, edges), batch_dst, num_segments)

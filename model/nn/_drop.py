@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-__all__ = ["EquivariantDropout", "DropPath"]
+__all__ = ["DropPath", "EquivariantDropout"]
 
 
 class EquivariantDropout(nn.Module):

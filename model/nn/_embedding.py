@@ -41,7 +41,9 @@ class PointEmbedding(nn.Module):
         out[:, 0, :] = self.bias.to(points.dtype)
         out[:, 1:4, :] = l1
         if self.lmax >= 2:
-            y = spherical_harmonics(normals, self.lmax) * math.sqrt(4 * math.pi / 3)  # (P, K); |Y_l| ~ 1
+            y = spherical_harmonics(normals, self.lmax) * math.sqrt(
+                4 * math.pi / 3
+            )  # (P, K); |Y_l| ~ 1
             wh = self.weight_high.to(points.dtype)
             for l in range(2, self.lmax + 1):
                 out[:, l * l : (l + 1) ** 2, :] = y[:, l * l : (l + 1) ** 2, None] * wh[l - 2]

@@ -12,7 +12,10 @@ and last linear maps commute with ``to_grid``/``from_grid`` (they mix channels, 
 maps mix coefficients), so they are folded into the two ``SO3Linear`` layers here: the
 same function class with one grid matmul instead of three. The grid is exact for the
 degree-4 integrand of two quadratic ``sigma`` (order 4, :class:`S2Grid`), so the layer is
-exactly equivariant with ``sigma = quadratic``.
+exactly equivariant with ``sigma = quadratic``. With ``grid_mlp=False`` (EquiFormerV2's
+``use_grid_mlp=False``) the grid part is a single ``sigma`` (its following linear map
+folds into the output layer) on an order-2 grid: a separable S^2 activation between two
+per-degree linear layers, about 2.5x cheaper for ``L = 3``.
 """
 
 from __future__ import annotations
@@ -30,6 +33,10 @@ from ._linear import SO3Linear
 __all__ = ["GridFeedForward"]
 
 
+#: Nodes per grid chunk in inference (bounds the ``(N, G, H)`` temporaries).
+NODE_CHUNK = 2048
+
+
 def _inplace(g: Tensor, kind: str) -> Tensor:
     if kind == "quadratic":
         return g.addcmul_(g, g)
@@ -39,42 +46,75 @@ def _inplace(g: Tensor, kind: str) -> Tensor:
 class GridFeedForward(nn.Module):
     """See the module doc."""
 
-    def __init__(self, lmax: int, channels: int, hidden_channels: int, *, activation: str, grid_order: int) -> None:
+    def __init__(
+        self,
+        lmax: int,
+        channels: int,
+        hidden_channels: int,
+        *,
+        activation: str,
+        grid_order: int,
+        grid_mlp: bool = True,
+    ) -> None:
         super().__init__()
-        self.lmax, self.channels, self.hidden, self.activation = lmax, channels, hidden_channels, activation
+        self.lmax, self.channels, self.hidden, self.activation = (
+            lmax,
+            channels,
+            hidden_channels,
+            activation,
+        )
+        self.grid_mlp = grid_mlp
         self.linear_in = SO3Linear(lmax, channels, hidden_channels)
         self.scalar = nn.Linear(channels, hidden_channels)
         bound = 1.0 / math.sqrt(hidden_channels)
-        self.grid_weight = nn.Parameter(torch.empty(hidden_channels, hidden_channels).uniform_(-bound, bound))
+        self.grid_weight = (
+            nn.Parameter(torch.empty(hidden_channels, hidden_channels).uniform_(-bound, bound))
+            if grid_mlp
+            else None
+        )
         self.linear_out = SO3Linear(lmax, hidden_channels, channels)
         self.grid = S2Grid(lmax, lmax, grid_order, edge=False)
         #: dtype of the grid part (``None``: the input's); ``torch.bfloat16`` runs it on AMX.
         self.grid_dtype: torch.dtype | None = None
 
     def forward(self, x: Tensor) -> Tensor:
-        to_g, from_g = self.grid.matrices(torch.float64 if x.dtype == torch.float64 else torch.float32)
-        a = prescale(self.activation)
         cd = self.grid_dtype or x.dtype
         y = self.linear_in(x).to(cd)
-        g = torch.matmul((to_g * a).to(cd), y)
-        if torch.is_grad_enabled():
-            g = prescaled_activation(g, self.activation)
-            g = prescaled_activation(g @ (self.grid_weight * a).to(cd), self.activation)
-        else:  # inference: update the grid values in place
-            g = _inplace(g, self.activation)
-            g = _inplace(g @ (self.grid_weight * a).to(cd), self.activation)
-        z = torch.matmul(from_g.to(cd), g).to(x.dtype)  # row 0 (l = 0) is replaced by the scalar path
-        z[..., 0, :] = F.silu(self.scalar(x[..., 0, :]))
+        if torch.is_grad_enabled() or y.shape[0] <= NODE_CHUNK:
+            z = self._grid(y, x.dtype)
+        else:  # inference: bound the (N, G, H) grid temporaries
+            z = torch.cat(
+                [
+                    self._grid(y[i : i + NODE_CHUNK], x.dtype)
+                    for i in range(0, y.shape[0], NODE_CHUNK)
+                ]
+            )
+        z[..., 0, :] = F.silu(self.scalar(x[..., 0, :]))  # l = 0 comes from the scalar path
         return self.linear_out(z)
+
+    def _grid(self, y: Tensor, out_dtype: torch.dtype) -> Tensor:
+        cd = y.dtype
+        to_g, from_g = self.grid.matrices(torch.float64 if cd == torch.float64 else torch.float32)
+        a = prescale(self.activation)
+        act = prescaled_activation if torch.is_grad_enabled() else _inplace  # inference: in place
+        g = act(torch.matmul((to_g * a).to(cd), y), self.activation)
+        if self.grid_weight is not None:
+            g = act(g @ (self.grid_weight * a).to(cd), self.activation)
+        return torch.matmul(from_g.to(cd), g).to(out_dtype)
 
     def flops(self, rows: int) -> int:
         k = (self.lmax + 1) ** 2
         g = self.grid.num_points
         h = self.hidden
+        mlp = g * h * h if self.grid_weight is not None else 0
         return (
-            self.linear_in.flops(rows) + self.linear_out.flops(rows)
-            + 2 * rows * (g * k * h + g * h * h + (k - 1) * g * h + self.channels * h)
+            self.linear_in.flops(rows)
+            + self.linear_out.flops(rows)
+            + 2 * rows * (g * k * h + mlp + k * g * h + self.channels * h)
         )
 
     def extra_repr(self) -> str:
-        return f"lmax={self.lmax}, channels={self.channels}, hidden={self.hidden}, sigma={self.activation}"
+        return (
+            f"lmax={self.lmax}, channels={self.channels}, hidden={self.hidden}, sigma={self.activation}, "
+            f"grid_mlp={self.grid_mlp}"
+        )

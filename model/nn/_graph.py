@@ -22,6 +22,7 @@ dummy row has its own softmax and is dropped, so padding never changes a result.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import torch
@@ -37,6 +38,9 @@ DEGENERATE_FRACTION = 1e-6
 #: Chunk lengths are padded to a multiple of this many edges (see the module doc).
 PAD = 64
 
+#: Edges per block when computing the Wigner rows (bounds the float32/float64 temporaries).
+WIGNER_BLOCK = 1 << 15
+
 
 @dataclass
 class PaddedEdges:
@@ -51,7 +55,11 @@ class PaddedEdges:
 
 @dataclass
 class EdgeSet:
-    """See the module doc. ``wigner_for`` (on the padded layout) is computed on first use."""
+    """See the module doc. ``wigner_for`` (on the padded layout) is computed on first use.
+
+    ``shared``: whether several blocks use this edge set (then its Wigner rows are stored
+    once; otherwise each chunk computes its own and nothing per-edge is kept).
+    """
 
     src: Tensor
     dst: Tensor
@@ -61,7 +69,8 @@ class EdgeSet:
     length: Tensor
     layout: EdgeLayout
     chunk_size: int
-    _wigner: dict = field(default_factory=dict, repr=False)
+    shared: bool = True
+    _cache: dict = field(default_factory=dict, repr=False)
     _chunks: list | None = field(default=None, repr=False)
 
     @property
@@ -69,30 +78,32 @@ class EdgeSet:
         return int(self.src.shape[0])
 
     def wigner_for(self, dtype: torch.dtype) -> Tensor:
-        """``D_kept`` ``(E, kept, K)`` in ``dtype`` (computed once in the vectors' dtype)."""
-        if dtype not in self._wigner:
-            base = self._wigner.get(self.vectors.dtype)
-            if base is None:
-                vec = self.padded.vectors
-                base = edge_wigner(vec, self.layout) if vec.shape[0] else vec.new_zeros(
-                    0, self.layout.num_kept, self.layout.num_coefficients
-                )
-                self._wigner[self.vectors.dtype] = base
-            if dtype != self.vectors.dtype:
-                self._wigner[dtype] = base.to(dtype)
-        return self._wigner[dtype]
+        """``D_kept`` ``(E_padded, kept, K)`` in ``dtype``, on the padded layout.
+
+        Computed once per edge set in the vectors' dtype, block by block, and stored only
+        in ``dtype`` (memory: ``kept * K`` entries per edge).
+        """
+        if dtype not in self._cache:
+            vec = self.padded.vectors
+            out = vec.new_empty(
+                vec.shape[0], self.layout.num_kept, self.layout.num_coefficients, dtype=dtype
+            )
+            for a in range(0, vec.shape[0], WIGNER_BLOCK):
+                out[a : a + WIGNER_BLOCK] = edge_wigner(vec[a : a + WIGNER_BLOCK], self.layout)
+            self._cache[dtype] = out
+        return self._cache[dtype]
 
     @property
     def padded(self) -> PaddedEdges:
-        if "padded" not in self._wigner:
-            self._wigner["padded"] = _pad(self)
-        return self._wigner["padded"]
+        if "padded" not in self._cache:
+            self._cache["padded"] = _pad(self)
+        return self._cache["padded"]
 
     def cached(self, key: tuple, make) -> Tensor:
         """Per-edge data shared by the blocks that use this edge set (e.g. the radial basis)."""
-        if key not in self._wigner:
-            self._wigner[key] = make()
-        return self._wigner[key]
+        if key not in self._cache:
+            self._cache[key] = make()
+        return self._cache[key]
 
     @property
     def chunks(self) -> list[tuple[int, int, int, int]]:
@@ -101,7 +112,7 @@ class EdgeSet:
         return self._chunks
 
 
-def _pad(edges: "EdgeSet") -> PaddedEdges:
+def _pad(edges: EdgeSet) -> PaddedEdges:
     dev = edges.src.device
     pieces, chunks, pos = [], [], 0
     dst_local = []
@@ -139,10 +150,12 @@ def _plan_chunks(dst: Tensor, num_dst: int, chunk_size: int) -> list[tuple[int, 
     starts = torch.nonzero(torch.diff(cid, prepend=cid[:1] - 1)).flatten().tolist()
     bounds = starts + [num_dst]
     off = offsets.tolist()
-    return [(off[a], off[b], a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+    return [(off[a], off[b], a, b) for a, b in itertools.pairwise(bounds)]
 
 
-def drop_degenerate(src: Tensor, dst: Tensor, pos_src: Tensor, pos_dst: Tensor, radius: float) -> tuple[Tensor, Tensor]:
+def drop_degenerate(
+    src: Tensor, dst: Tensor, pos_src: Tensor, pos_dst: Tensor, radius: float
+) -> tuple[Tensor, Tensor]:
     """Remove edges of (near) zero length; keeps the order of the rest."""
     v = pos_src[src] - pos_dst[dst]
     keep = v.norm(dim=-1) > DEGENERATE_FRACTION * radius
@@ -150,13 +163,28 @@ def drop_degenerate(src: Tensor, dst: Tensor, pos_src: Tensor, pos_dst: Tensor, 
 
 
 def build_edge_set(
-    src: Tensor, dst: Tensor, pos_src: Tensor, pos_dst: Tensor, radius: float, layout: EdgeLayout, chunk_size: int
+    src: Tensor,
+    dst: Tensor,
+    pos_src: Tensor,
+    pos_dst: Tensor,
+    radius: float,
+    layout: EdgeLayout,
+    chunk_size: int,
+    *,
+    shared: bool = True,
 ) -> EdgeSet:
     """An :class:`EdgeSet` from dst-sorted, non-degenerate ``src``/``dst`` indices."""
     vectors = pos_src[src] - pos_dst[dst]
     return EdgeSet(
-        src=src, dst=dst, num_src=int(pos_src.shape[0]), num_dst=int(pos_dst.shape[0]),
-        vectors=vectors, length=vectors.norm(dim=-1) / radius, layout=layout, chunk_size=chunk_size,
+        src=src,
+        dst=dst,
+        num_src=int(pos_src.shape[0]),
+        num_dst=int(pos_dst.shape[0]),
+        vectors=vectors,
+        length=vectors.norm(dim=-1) / radius,
+        layout=layout,
+        chunk_size=chunk_size,
+        shared=shared,
     )
 
 
@@ -166,4 +194,13 @@ def reverse_edges(edges: EdgeSet, pos_src: Tensor, pos_dst: Tensor, radius: floa
     ``pos_src``/``pos_dst`` are the positions of the *new* source/target sets.
     """
     order = torch.sort(edges.src, stable=True).indices
-    return build_edge_set(edges.dst[order], edges.src[order], pos_src, pos_dst, radius, edges.layout, edges.chunk_size)
+    return build_edge_set(
+        edges.dst[order],
+        edges.src[order],
+        pos_src,
+        pos_dst,
+        radius,
+        edges.layout,
+        edges.chunk_size,
+        shared=edges.shared,
+    )

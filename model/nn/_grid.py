@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from ..so3 import sh_dim, spherical_harmonics
+from ..so3 import spherical_harmonics
 from ._layout import EdgeLayout
 
 __all__ = ["S2Grid", "exact_grid_shape"]
@@ -44,7 +44,9 @@ def exact_grid_shape(lmax: int, mmax: int, order: int) -> tuple[int, int]:
 
 
 @lru_cache(maxsize=32)
-def _grid_matrices(lmax: int, mmax: int, n_theta: int, n_phi: int, edge: bool) -> tuple[Tensor, Tensor]:
+def _grid_matrices(
+    lmax: int, mmax: int, n_theta: int, n_phi: int, edge: bool
+) -> tuple[Tensor, Tensor]:
     """float64 ``to_grid (G, n)`` and ``from_grid (n, G)``."""
     z, w = np.polynomial.legendre.leggauss(n_theta)
     z = torch.tensor(z, dtype=torch.float64)
@@ -52,7 +54,11 @@ def _grid_matrices(lmax: int, mmax: int, n_theta: int, n_phi: int, edge: bool) -
     phi = torch.arange(n_phi, dtype=torch.float64) * (2.0 * math.pi / n_phi)
     s = torch.sqrt((1.0 - z * z).clamp_min(0.0))
     pts = torch.stack(
-        [s[:, None] * torch.cos(phi)[None], s[:, None] * torch.sin(phi)[None], z[:, None].expand(-1, n_phi)],
+        [
+            s[:, None] * torch.cos(phi)[None],
+            s[:, None] * torch.sin(phi)[None],
+            z[:, None].expand(-1, n_phi),
+        ],
         dim=-1,
     ).reshape(-1, 3)
     weights = (w[:, None] * (2.0 * math.pi / n_phi)).expand(-1, n_phi).reshape(-1)

@@ -19,11 +19,15 @@ __all__ = ["SO3Linear"]
 class SO3Linear(nn.Module):
     """Per-degree linear layer; see the module doc."""
 
-    def __init__(self, lmax: int, in_channels: int, out_channels: int, *, bias: bool = True) -> None:
+    def __init__(
+        self, lmax: int, in_channels: int, out_channels: int, *, bias: bool = True
+    ) -> None:
         super().__init__()
         self.lmax, self.in_channels, self.out_channels = lmax, in_channels, out_channels
         bound = 1.0 / math.sqrt(in_channels)
-        self.weight = nn.Parameter(torch.empty(lmax + 1, in_channels, out_channels).uniform_(-bound, bound))
+        self.weight = nn.Parameter(
+            torch.empty(lmax + 1, in_channels, out_channels).uniform_(-bound, bound)
+        )
         self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
 
     def forward(self, x: Tensor) -> Tensor:

@@ -23,24 +23,33 @@ __all__ = ["EquivariantRMSNorm"]
 class EquivariantRMSNorm(nn.Module):
     """See the module doc."""
 
-    def __init__(self, lmax: int, channels: int, *, eps: float = 1e-5, centering: bool = True) -> None:
+    def __init__(
+        self, lmax: int, channels: int, *, eps: float = 1e-5, centering: bool = True
+    ) -> None:
         super().__init__()
         self.lmax, self.channels, self.eps, self.centering = lmax, channels, eps, centering
         self.weight = nn.Parameter(torch.ones(lmax + 1, channels))
         self.bias = nn.Parameter(torch.zeros(channels))
         deg = sh_degrees(lmax)
-        self.register_buffer("balance", (1.0 / ((2 * deg + 1) * (lmax + 1))).to(torch.float32), persistent=False)
+        self.register_buffer(
+            "balance", (1.0 / ((2 * deg + 1) * (lmax + 1))).to(torch.float32), persistent=False
+        )
         self.register_buffer("expand", deg, persistent=False)
 
     def forward(self, x: Tensor) -> Tensor:
+        x0 = x[..., 0, :]
         if self.centering:
-            x0 = x[..., :1, :]
-            x = torch.cat([x0 - x0.mean(dim=-1, keepdim=True), x[..., 1:, :]], dim=-2)
-        sq = torch.einsum("...kc,k->...c", x * x, self.balance.to(x.dtype))
+            x0 = x0 - x0.mean(dim=-1, keepdim=True)
+        bal = self.balance.to(x.dtype)
+        # sum over coefficients of balance * x^2, with the centred l = 0 row
+        sq = torch.einsum("...kc,k->...c", x * x, bal) + bal[0] * (
+            x0 * x0 - x[..., 0, :] * x[..., 0, :]
+        )
         inv = torch.rsqrt(sq.mean(dim=-1, keepdim=True) + self.eps)  # (..., 1)
-        w = self.weight.to(x.dtype).index_select(0, self.expand)  # (K, C)
-        out = x * (inv.unsqueeze(-1) * w)
-        return torch.cat([out[..., :1, :] + self.bias.to(x.dtype), out[..., 1:, :]], dim=-2)
+        w = self.weight.to(x.dtype)
+        out = x * (inv.unsqueeze(-1) * w.index_select(0, self.expand))
+        out[..., 0, :] = x0 * inv * w[0] + self.bias.to(x.dtype)
+        return out
 
     def extra_repr(self) -> str:
         return f"lmax={self.lmax}, channels={self.channels}, eps={self.eps}, centering={self.centering}"

@@ -47,8 +47,12 @@ class RadialMLP(nn.Module):
         super().__init__()
         self.in_features, self.hidden, self.out_features = in_features, hidden, out_features
         self.net = nn.Sequential(
-            nn.Linear(in_features, hidden), nn.LayerNorm(hidden), nn.SiLU(),
-            nn.Linear(hidden, hidden), nn.LayerNorm(hidden), nn.SiLU(),
+            nn.Linear(in_features, hidden),
+            nn.LayerNorm(hidden),
+            nn.SiLU(),
+            nn.Linear(hidden, hidden),
+            nn.LayerNorm(hidden),
+            nn.SiLU(),
             nn.Linear(hidden, out_features),
         )
 

@@ -36,23 +36,42 @@ class SO2Convolution(nn.Module):
     """See the module doc."""
 
     def __init__(
-        self, lmax: int, mmax: int, in_channels: int, out_channels: int, *, extra_m0_channels: int = 0, bias: bool = True
+        self,
+        lmax: int,
+        mmax: int,
+        in_channels: int,
+        out_channels: int,
+        *,
+        extra_m0_channels: int = 0,
+        bias: bool = True,
     ) -> None:
         super().__init__()
         self.layout = EdgeLayout(lmax, mmax)
         self.lmax, self.mmax = lmax, mmax
-        self.in_channels, self.out_channels, self.extra = in_channels, out_channels, extra_m0_channels
+        self.in_channels, self.out_channels, self.extra = (
+            in_channels,
+            out_channels,
+            extra_m0_channels,
+        )
         n0 = lmax + 1
         b0 = 1.0 / math.sqrt(n0 * in_channels)
-        self.weight_m0 = nn.Parameter(torch.empty(n0 * in_channels, n0 * out_channels + extra_m0_channels).uniform_(-b0, b0))
-        self.bias_m0 = nn.Parameter(torch.zeros(n0 * out_channels + extra_m0_channels)) if bias else None
+        self.weight_m0 = nn.Parameter(
+            torch.empty(n0 * in_channels, n0 * out_channels + extra_m0_channels).uniform_(-b0, b0)
+        )
+        self.bias_m0 = (
+            nn.Parameter(torch.zeros(n0 * out_channels + extra_m0_channels)) if bias else None
+        )
         self.weight_real = nn.ParameterList()
         self.weight_imag = nn.ParameterList()
         for m in range(1, mmax + 1):
             n = self.layout.degrees(m)
             bm = 1.0 / math.sqrt(2 * n * in_channels)
-            self.weight_real.append(nn.Parameter(torch.empty(n * in_channels, n * out_channels).uniform_(-bm, bm)))
-            self.weight_imag.append(nn.Parameter(torch.empty(n * in_channels, n * out_channels).uniform_(-bm, bm)))
+            self.weight_real.append(
+                nn.Parameter(torch.empty(n * in_channels, n * out_channels).uniform_(-bm, bm))
+            )
+            self.weight_imag.append(
+                nn.Parameter(torch.empty(n * in_channels, n * out_channels).uniform_(-bm, bm))
+            )
 
     def fused_weights(self, dtype: torch.dtype) -> list[Tensor]:
         """Per-``m`` matmul operands (built once per forward, reused over edge chunks)."""
@@ -62,7 +81,9 @@ class SO2Convolution(nn.Module):
             out.append(torch.cat([torch.cat([wr, wi], 1), torch.cat([-wi, wr], 1)], 0))
         return out
 
-    def forward(self, x: Tensor, radial: Tensor | None = None, weights: list[Tensor] | None = None) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, x: Tensor, radial: Tensor | None = None, weights: list[Tensor] | None = None
+    ) -> tuple[Tensor, Tensor]:
         """``(E, kept, C_in)[, (E, kept, C_in)] -> ((E, kept, C_out), (E, extra))``."""
         if weights is None:
             weights = self.fused_weights(x.dtype)
