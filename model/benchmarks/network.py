@@ -11,9 +11,9 @@ Per preset (default: :data:`orbitgrasp.model.config.DEFAULT_PRESET`) and per ``k
 best of ``--repeat``), achieved GFLOP/s, training-step time (forward + backward, train mode,
 one step) and peak memory (CPU: peak RSS of the process during the call, reset through
 ``/proc/self/clear_refs``; CUDA: ``max_memory_allocated``). Inputs are synthetic tabletop
-neighbourhoods (:func:`synthetic_neighbourhoods`: voxel-downsampled surfaces of boxes,
-cylinders and spheres on a table, 5.5 mm voxels, ``--points`` nearest points around FPS
-centres). ``--component so2`` times one SO(2) convolution (gather, rotation into the edge
+neighbourhoods (:func:`synthetic_neighbourhoods`: the ray-cast depth cloud of
+:mod:`._synthetic` after the service's preprocessing, ``--points`` nearest points around
+FPS centres). ``--component so2`` times one SO(2) convolution (gather, rotation into the edge
 frames, radial weights, the SO(2) linear map) against a straightforward implementation.
 """
 
@@ -29,9 +29,10 @@ from collections.abc import Callable
 
 import torch
 
-from ..cloud import farthest_point_sampling, knn
+from ..cloud import PreprocessConfig, farthest_point_sampling, knn, preprocess
 from ..config import DEFAULT_PRESET, PRESETS, get_preset
 from ..network import GraspQualityNet, configure_cpu_allocator
+from ._synthetic import TABLE_HEIGHT, synthetic_depth_scene
 
 __all__ = ["ROOFLINE_GFLOPS", "main", "synthetic_neighbourhoods", "synthetic_scene"]
 
@@ -40,71 +41,16 @@ ROOFLINE_GFLOPS = {"fp32": 170.0, "bf16": 450.0}
 
 
 # --------------------------------------------------------------------------- inputs
-def synthetic_scene(
-    seed: int = 0, *, voxel: float = 0.0055, objects: int = 5, dtype: torch.dtype = torch.float32
-):
-    """A tabletop scene: the table (0.3 m square, z = 0) and boxes, cylinders, spheres on it.
+def synthetic_scene(seed: int = 0, *, dtype: torch.dtype = torch.float32):
+    """The preprocessed synthetic tabletop of :mod:`._synthetic` (table at z = 0.05 m).
 
-    Surface samples with exact outward normals, voxel-downsampled (first sample per
-    cell). Returns ``(points (N, 3), normals (N, 3))``, metres, z up; deterministic.
+    The ray-cast depth cloud goes through the same :func:`~orbitgrasp.model.cloud.preprocess`
+    as the service's requests (benchmark workspace, outlier removal, normals, 5.5 mm
+    voxels). Returns ``(points (N, 3), normals (N, 3))``, metres, z up; deterministic.
     """
-    g = torch.Generator().manual_seed(seed)
-    f64 = torch.float64
-
-    def u(*shape):
-        return torch.rand(*shape, generator=g, dtype=f64)
-
-    up = torch.tensor([[0.0, 0.0, 1.0]], dtype=f64)
-    n_table = 40000
-    pts = [torch.cat([u(n_table, 2) * 0.3, torch.zeros(n_table, 1, dtype=f64)], 1)]
-    nrm = [up.expand(n_table, 3)]
-    for j in range(objects):
-        c = torch.cat([0.06 + u(2) * 0.18, torch.zeros(1, dtype=f64)])
-        m = 20000
-        if j % 3 == 0:  # sphere resting on the table
-            r = 0.02 + 0.02 * u(1)
-            d = torch.randn(m, 3, generator=g, dtype=f64)
-            d = d / d.norm(dim=-1, keepdim=True)
-            p, q = c + up[0] * r + r * d, d
-        elif j % 3 == 1:  # upright cylinder with its top cap
-            r, h = 0.015 + 0.02 * u(1), 0.04 + 0.08 * u(1)
-            a, z = u(m) * 2 * math.pi, u(m) * h
-            side = torch.stack([torch.cos(a), torch.sin(a), torch.zeros_like(a)], 1)
-            p = c + side * r + z[:, None] * up[0]
-            mc = m // 4
-            rr, aa = r * torch.sqrt(u(mc)), u(mc) * 2 * math.pi
-            top = c + torch.stack([rr * torch.cos(aa), rr * torch.sin(aa), h.expand(mc)], 1)
-            p, q = torch.cat([p, top]), torch.cat([side, up.expand(mc, 3)])
-        else:  # box with a random yaw (no bottom face)
-            size = 0.03 + 0.06 * u(3)
-            face = torch.randint(0, 5, (m,), generator=g)
-            loc = u(m, 3) - 0.5
-            axis = torch.tensor([0, 0, 1, 1, 2])[face]
-            sign = torch.tensor([-1.0, 1, -1, 1, 1], dtype=f64)[face]
-            loc[torch.arange(m), axis] = 0.5 * sign
-            q = torch.zeros(m, 3, dtype=f64)
-            q[torch.arange(m), axis] = sign
-            p = loc * size
-            p[:, 2] += size[2] / 2
-            yaw = u(1)[0] * 2 * math.pi
-            rot = torch.tensor(
-                [
-                    [math.cos(yaw), -math.sin(yaw), 0],
-                    [math.sin(yaw), math.cos(yaw), 0],
-                    [0, 0, 1.0],
-                ],
-                dtype=f64,
-            )
-            p, q = p @ rot.T + c, q @ rot.T
-        pts.append(p)
-        nrm.append(q)
-    p, q = torch.cat(pts), torch.cat(nrm)
-    cell = torch.floor(p / voxel).long()
-    key = (cell[:, 0] * 4096 + cell[:, 1]) * 4096 + cell[:, 2]
-    _, inv = torch.unique(key, return_inverse=True)
-    first = torch.full((int(inv.max()) + 1,), p.shape[0], dtype=torch.long)
-    first = first.scatter_reduce(0, inv, torch.arange(p.shape[0]), "amin")
-    return p[first].to(dtype), q[first].to(dtype)
+    scene = synthetic_depth_scene(seed)
+    cloud = preprocess(scene.points, camera_position=scene.camera_position, config=PreprocessConfig.benchmark())
+    return torch.from_numpy(cloud.points).to(dtype), torch.from_numpy(cloud.normals).to(dtype)
 
 
 def synthetic_neighbourhoods(
@@ -117,7 +63,7 @@ def synthetic_neighbourhoods(
     ``(points (k * points, 3), normals, batch (k * points,))``.
     """
     p, n = synthetic_scene(seed, dtype=dtype)
-    obj = p[:, 2] > 0.005
+    obj = p[:, 2] > TABLE_HEIGHT + 0.005
     centres = p[obj][farthest_point_sampling(p[obj], k)]
     idx, _ = knn(centres, p, points)
     pp = p[idx]  # (k, points, 3)
