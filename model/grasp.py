@@ -35,10 +35,13 @@ class GripperSpec:
             checked with against the table; its far end along the approach is at the
             fingertips, ``tip_ahead_of_tcp`` beyond the TCP, and it reaches back towards
             the hand (so it also covers the finger root).
-        tip_ahead_of_tcp: distance along the approach from the TCP to the fingertips
-            (half the pad depth: the TCP sits at the middle of the pads).
-        tcp_to_hand_origin: distance along the approach from the hand body origin
-            (the flange side) to the TCP.
+        tip_ahead_of_tcp: distance along the approach from the TCP to the fingertips.
+            The Panda's TCP sits 1 cm behind the fingertips, so the closing line passes
+            through the contact with 4 cm of pad behind it.
+        tcp_to_hand_origin: distance along the approach from the hand's URDF link
+            origin (the flange) to the TCP. The Panda: fingertips 0.1122 m ahead of the
+            flange, TCP at 0.1025 m (the reference quotes 6.25 cm from the hand's centre
+            of mass, which lies 4 cm ahead of the flange).
         table_backoff_step, table_backoff_max: a grasp whose finger boxes reach below
             the table is moved back along ``-z`` in steps of ``table_backoff_step``,
             at most ``table_backoff_max``; beyond that it is rejected.
@@ -48,8 +51,8 @@ class GripperSpec:
     finger_depth: float = 0.05
     contact_clearance: float = 0.008
     finger_box: tuple[float, float, float] = (0.018, 0.009, 0.09)
-    tip_ahead_of_tcp: float = 0.025
-    tcp_to_hand_origin: float = 0.0625
+    tip_ahead_of_tcp: float = 0.0097
+    tcp_to_hand_origin: float = 0.1025
     table_backoff_step: float = 0.0005
     table_backoff_max: float = 0.007
 

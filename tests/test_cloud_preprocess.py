@@ -161,6 +161,19 @@ def test_sphere_normals_radial_and_towards_camera():
     assert ((est.normals[visible] * u[visible]).sum(1) > 0.99).all()
 
 
+def test_per_point_cameras_orient_each_point_towards_its_own_view():
+    center = np.array([0.15, 0.15, 0.1])
+    pts, u = fibonacci_sphere(4000, 0.05, center)
+    cams = np.where((pts[:, :1] > center[0]), [[1.0, 0.15, 0.1]], [[-1.0, 0.15, 0.1]])
+    est = estimate_normals(pts, 0.02, 30, cams)
+    assert ((est.normals * (cams - pts)).sum(1) >= 0).all()
+    # Through the pipeline, cameras are filtered along with their points.
+    cloud = preprocess(pts, camera_position=cams, config=PreprocessConfig(workspace=None, statistical=None, radius=None, voxel_size=None))
+    assert ((cloud.normals * (cams - cloud.points)).sum(1) >= 0).all()
+    with pytest.raises(InvalidInputError):
+        preprocess(pts, camera_position=cams[:-1])
+
+
 def test_normals_without_camera_point_up_and_plane_is_z():
     pts, is_out = plane_with_outliers()
     est = estimate_normals(pts[~is_out], 0.04, 30)

@@ -209,7 +209,8 @@ def _positive(value: Any, name: str, *, integer: bool = False) -> None:
         raise InvalidInputError(f"{name} must be {kind}, got {value!r}", field=name)
 
 
-def _camera(camera_position: Any) -> np.ndarray | None:
+def _camera(camera_position: Any, num_points: int | None = None) -> np.ndarray | None:
+    """``(3,)``, or ``(N, 3)`` per point (several cameras) when ``num_points`` is given."""
     if camera_position is None:
         return None
     try:
@@ -218,9 +219,10 @@ def _camera(camera_position: Any) -> np.ndarray | None:
         raise InvalidInputError(
             f"camera_position must be 3 numbers: {exc}", field="camera_position"
         ) from exc
-    if cam.shape != (3,):
+    if cam.shape != (3,) and not (num_points is not None and cam.shape == (num_points, 3)):
+        allowed = "(3,)" if num_points is None else f"(3,) or ({num_points}, 3)"
         raise InvalidInputError(
-            f"camera_position must have shape (3,), got {cam.shape}", field="camera_position"
+            f"camera_position must have shape {allowed}, got {cam.shape}", field="camera_position"
         )
     if not np.isfinite(cam).all():
         raise NonFiniteError("camera_position is not finite", field="camera_position", count=1)
@@ -424,7 +426,7 @@ def _normals(
 
     p64 = pts.astype(np.float64)
     up = np.array([0.0, 0.0, 1.0])
-    view = cam[None, :] - p64 if cam is not None else np.broadcast_to(up, p64.shape)
+    view = cam - p64 if cam is not None else np.broadcast_to(up, p64.shape)
     if fallback.any():
         v = view[fallback]
         length = np.linalg.norm(v, axis=1, keepdims=True)
@@ -459,14 +461,15 @@ def estimate_normals(
         points: ``(N, 3)`` world points, metres.
         radius: neighbourhood radius, metres.
         max_neighbors: at most this many neighbours (the point included), ``>= 3``.
-        camera_position: ``(3,)`` world position of the camera, or ``None``.
+        camera_position: ``(3,)`` world position of the camera, ``(N, 3)`` one per point,
+            or ``None``.
 
     Returns:
         :class:`NormalEstimate` with ``normals`` ``(N, 3)`` float32 and ``fallback`` ``(N,)`` bool.
     """
     pts = validate_points(points)
     _check_normals_args(radius, max_neighbors)
-    cam = _camera(camera_position)
+    cam = _camera(camera_position, pts.shape[0])
     return _normals(_Knn(pts, int(max_neighbors)), float(radius), int(max_neighbors), cam)
 
 
@@ -548,7 +551,8 @@ def preprocess(
         normals: optional ``(N, 3)`` normals; validated, normalised and carried through
             (no estimation, and ``camera_position`` is then unused).
         camera_position: ``(3,)`` world camera position for normal orientation
-            (``None``: towards +z). For several cameras pass normals or one cloud per camera.
+            (``None``: towards +z), or ``(N, 3)``: each point's own camera (a cloud merged
+            from several views).
         config: stage settings (:class:`PreprocessConfig`).
 
     Returns:
@@ -562,7 +566,7 @@ def preprocess(
     """
     pts = validate_points(points)
     nrm = None if normals is None else validate_normals(normals, pts.shape[0])
-    cam = _camera(camera_position)
+    cam = _camera(camera_position, pts.shape[0])
     if nrm is None and config.normals is None:
         raise InvalidInputError(
             "normal estimation is disabled (config.normals=None) and no normals were given",
@@ -571,10 +575,12 @@ def preprocess(
     n_input = pts.shape[0]
 
     def apply(mask: np.ndarray, stage: str) -> None:
-        nonlocal pts, nrm
+        nonlocal pts, nrm, cam
         pts = pts[mask]
         if nrm is not None:
             nrm = nrm[mask]
+        if cam is not None and cam.ndim == 2:
+            cam = cam[mask]
         if pts.shape[0] == 0:
             raise EmptyCloudError(
                 f"no points left after {stage} (of {n_input} input points)", field="points"
