@@ -27,8 +27,14 @@ def _bench(argv: list[str]) -> int:
     return bench_main(argv)
 
 
+def _benchmark(argv: list[str]) -> int:
+    from orbitgrasp.simulator.cli import benchmark_main
+
+    return benchmark_main(argv)
+
+
 #: Subcommands that own their whole argument list (their parsers live with their code).
-_DELEGATED = {"bench": _bench}
+_DELEGATED = {"bench": _bench, "benchmark": _benchmark}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,6 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.set_defaults(run=_serve)
 
     sub.add_parser("bench", help="time the network's presets (orbitgrasp bench --help for options)")
+    sub.add_parser("benchmark", help="clutter-removal benchmark in PyBullet (orbitgrasp benchmark --help)")
     return parser
 
 

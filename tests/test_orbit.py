@@ -101,14 +101,15 @@ def test_upward_approaches_are_dropped_beyond_fifteen_degrees():
 
 def test_table_backoff_moves_up_in_half_millimetre_steps_and_rejects_beyond_the_limit():
     table = 0.05
-    # Top-down grasp (z = -e_z): the fingertips are 2.5 cm below the TCP, and the
-    # box ends there, so its lowest point is the fingertip level.
+    # Top-down grasp (z = -e_z): the fingertips are tip_ahead_of_tcp below the TCP,
+    # and the box ends there, so its lowest point is the fingertip level.
+    tip = PANDA.tip_ahead_of_tcp
     r = torch.tensor([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]], dtype=torch.float64)
     assert torch.isclose(torch.linalg.det(r), torch.tensor(1.0, dtype=torch.float64))
     pos = torch.stack([
-        torch.tensor([0.1, 0.1, table + 0.026], dtype=torch.float64),  # already clear
-        torch.tensor([0.1, 0.1, table + 0.025 - 0.0031], dtype=torch.float64),  # needs 3.5 mm
-        torch.tensor([0.1, 0.1, table + 0.025 - 0.0100], dtype=torch.float64),  # needs 10 mm: rejected
+        torch.tensor([0.1, 0.1, table + tip + 0.001], dtype=torch.float64),  # already clear
+        torch.tensor([0.1, 0.1, table + tip - 0.0031], dtype=torch.float64),  # needs 3.5 mm
+        torch.tensor([0.1, 0.1, table + tip - 0.0100], dtype=torch.float64),  # needs 10 mm: rejected
     ])
     rot = r.expand(3, 3, 3)
     moved, valid = table_backoff(pos, rot, table)

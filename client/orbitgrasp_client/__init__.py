@@ -6,10 +6,13 @@ controller without torch, pybullet or open3d.
 
 from ._client import OrbitGraspClient
 from ._errors import APIConnectionError, APIError, APIStatusError, APITimeoutError
+from ._types import DetectResponse, Grasp
 
 __version__ = "0.1.0"
 __all__ = [
     "OrbitGraspClient",
+    "DetectResponse",
+    "Grasp",
     "APIError",
     "APIStatusError",
     "APIConnectionError",
