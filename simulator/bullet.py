@@ -21,22 +21,23 @@ from __future__ import annotations
 import contextlib
 import os
 import pkgutil
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import pybullet
 from pybullet_utils import bullet_client
 from scipy.spatial.transform import Rotation
+from typing_extensions import Self
 
 __all__ = [
     "Contact",
     "World",
+    "invert",
     "pose",
     "pose_to_pos_quat",
     "translation",
-    "invert",
 ]
 
 
@@ -143,7 +144,7 @@ class World:
         with contextlib.suppress(Exception):
             self.p.disconnect()
 
-    def __enter__(self) -> "World":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

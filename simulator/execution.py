@@ -16,6 +16,7 @@ what the benchmark measures:
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,13 +71,17 @@ def execute_grasp(
     *,
     static_bodies: frozenset[int] | set[int] = frozenset(),
     remove_held: bool = True,
+    remove: Callable[[int], None] | None = None,
     config: ExecutionConfig = ExecutionConfig(),
 ) -> GraspResult:
     """Execute the grasp ``T_world_grasp`` (TCP pose, hand frame of :mod:`orbitgrasp.model.grasp`).
 
     Args:
         static_bodies: bodies that never count as held (the table).
-        remove_held: remove the held body from the world on success (the protocol).
+        remove_held: remove the held body on success (the protocol), before the hand
+            goes home.
+        remove: how to remove it (e.g. a scene's bookkeeping method); default
+            :meth:`World.remove`.
 
     The hand ends at home, open. Other bodies are left where physics put them.
     """
@@ -115,6 +120,6 @@ def execute_grasp(
             held = min(touching - set(static_bodies))
         outcome, body = GraspOutcome.SUCCESS, held
         if remove_held:
-            world.remove(held)
+            (remove or world.remove)(held)
     hand.home()
     return GraspResult(outcome, opening, body)

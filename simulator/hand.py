@@ -21,12 +21,11 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-
 from orbitgrasp.model.grasp import PANDA, GripperSpec
 
 from .bullet import World, invert, pose, translation
 
-__all__ = ["Hand", "builtin_hand_urdf", "HAND_HOME"]
+__all__ = ["HAND_HOME", "Hand", "builtin_hand_urdf"]
 
 #: Where the hand waits between grasps: high above the workspace, pointing down.
 HAND_HOME = pose((0.15, 0.15, 0.8), np.diag([1.0, -1.0, -1.0]))
@@ -143,7 +142,7 @@ class Hand:
         """Drive both fingers shut for ``duration`` seconds of simulated time."""
         for j in self.joints:
             self.world.drive_joint(self.body, j, 0.0, self.finger_force)
-        self.world.step(int(round(duration / self.world.dt)))
+        self.world.step(round(duration / self.world.dt))
 
     def opening(self) -> float:
         """Current distance between the finger pads (metres)."""
