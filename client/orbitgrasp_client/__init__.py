@@ -10,12 +10,12 @@ from ._types import DetectResponse, Grasp
 
 __version__ = "0.1.0"
 __all__ = [
-    "OrbitGraspClient",
-    "DetectResponse",
-    "Grasp",
+    "APIConnectionError",
     "APIError",
     "APIStatusError",
-    "APIConnectionError",
     "APITimeoutError",
+    "DetectResponse",
+    "Grasp",
+    "OrbitGraspClient",
     "__version__",
 ]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import httpx
 import numpy as np
@@ -12,6 +12,9 @@ import numpy as np
 from ._constants import DEFAULT_BASE_URL, DEFAULT_TIMEOUT_S, ENV_BASE_URL, ENV_TOKEN
 from ._errors import APIConnectionError, APIStatusError, APITimeoutError
 from ._types import DetectResponse
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
 
 __all__ = ["OrbitGraspClient"]
 
@@ -43,7 +46,7 @@ class OrbitGraspClient:
             base_url=self.base_url, timeout=timeout, headers=headers, transport=transport
         )
 
-    def __enter__(self) -> "OrbitGraspClient":
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

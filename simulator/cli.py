@@ -1,0 +1,66 @@
+"""Command lines of the simulator: ``orbitgrasp benchmark``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+__all__ = ["benchmark_main", "benchmark_parser"]
+
+
+def benchmark_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="orbitgrasp benchmark",
+        description="Clutter-removal benchmark in PyBullet (VGN protocol): GSR and DR per run.",
+    )
+    p.add_argument("--scene", choices=["pile", "packed"], default="pile")
+    p.add_argument("--view", choices=["single", "multi"], default="single")
+    p.add_argument("--rounds", type=int, default=100, help="rounds per run (default 100)")
+    p.add_argument("--runs", type=int, default=1, help="independent runs (default 1; the protocol uses 5)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--objects", type=Path, default=None,
+                   help="root of a VGN-layout object folder (its <scene>/test split); default: the built-in set")
+    p.add_argument("--hand", default=None,
+                   help="hand URDF, or 'builtin'; default: <objects>/panda/hand.urdf when present, else built in")
+    p.add_argument("--planner", default="model",
+                   help="'model' (bundled weights), 'baseline', a .safetensors path, or a service URL")
+    p.add_argument("--camera", choices=["orbitgrasp", "edgegrasp"], default="orbitgrasp",
+                   help="single-view camera distribution")
+    p.add_argument("--noise", type=float, default=0.0005, help="point noise std (m), default 0.0005")
+    p.add_argument("--workers", type=int, default=1, help="parallel processes over runs")
+    p.add_argument("--out", type=Path, default=None, help="folder for summary.json, rounds.csv, grasps.csv")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def benchmark_main(argv: Sequence[str] | None = None) -> int:
+    args = benchmark_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from .benchmark import BenchmarkConfig, run_benchmark
+
+    config = BenchmarkConfig(
+        scene=args.scene,
+        view=args.view,
+        rounds=args.rounds,
+        runs=args.runs,
+        seed=args.seed,
+        objects=str(args.objects) if args.objects is not None else None,
+        hand=args.hand,
+        noise_std=args.noise,
+        camera=args.camera,
+    )
+    summary = run_benchmark(config, args.planner, out=args.out, workers=args.workers, progress=not args.no_progress)
+    print(
+        f"{args.scene}/{args.view} planner={args.planner}: "
+        f"GSR {100 * summary.gsr['mean']:.1f} ± {100 * summary.gsr['std']:.1f} %, "
+        f"DR {100 * summary.dr['mean']:.1f} ± {100 * summary.dr['std']:.1f} % "
+        f"over {summary.rounds} rounds, {summary.attempts} attempts; "
+        f"{summary.seconds_per_attempt:.2f} s/attempt, {summary.seconds_per_round:.2f} s/round"
+    )
+    print("outcomes: " + json.dumps(summary.failure_reasons))
+    if args.out is not None:
+        print(f"wrote {args.out / 'summary.json'}")
+    return 0

@@ -1,0 +1,84 @@
+"""The clutter-removal benchmark: metric arithmetic, and short real rounds with the baseline."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from orbitgrasp.simulator.benchmark import (
+    AttemptRecord,
+    BenchmarkConfig,
+    RoundRecord,
+    RunResult,
+    run_benchmark,
+    summarize,
+)
+from orbitgrasp.simulator.cli import benchmark_main
+
+
+def _attempt(run: int, rnd: int, i: int, outcome: str) -> AttemptRecord:
+    return AttemptRecord(run, rnd, i, outcome, 0.9, 10.0, 0.1, 0.1, 0.1, 0.08, "", 5, 100, 0.1, 0.1, 0.1)
+
+
+def test_gsr_and_dr_are_pooled_per_run_then_averaged() -> None:
+    # Run 0: 2 rounds; 5 placed + 4 placed; 4 + 2 removed; 6 + 4 attempts.
+    run0 = RunResult(
+        0,
+        [RoundRecord(0, 0, 5, 4, 6, 4, "failures", 1.0), RoundRecord(0, 1, 4, 2, 4, 2, "failures", 1.0)],
+        [_attempt(0, 0, i, "success" if i < 4 else "dropped") for i in range(6)]
+        + [_attempt(0, 1, i, "success" if i < 2 else "collision_pregrasp") for i in range(4)],
+    )
+    # Run 1: one round, all 5 cleared in 5 attempts, then a "no_grasp" row that is not an attempt.
+    run1 = RunResult(
+        1,
+        [RoundRecord(1, 0, 5, 5, 5, 5, "cleared", 2.0)],
+        [_attempt(1, 0, i, "success") for i in range(5)],
+    )
+    s = summarize([run0, run1], BenchmarkConfig(rounds=2, runs=2), "baseline")
+    assert run0.gsr == pytest.approx(6 / 10) and run0.dr == pytest.approx(6 / 9)
+    assert s.gsr["runs"] == pytest.approx([0.6, 1.0])
+    assert s.gsr["mean"] == pytest.approx(0.8) and s.gsr["std"] == pytest.approx(0.2)
+    assert s.dr["mean"] == pytest.approx((6 / 9 + 1.0) / 2)
+    assert s.attempts == 15 and s.rounds == 3
+    assert s.failure_reasons == {"collision_pregrasp": 2, "dropped": 2, "success": 11}
+    assert s.seconds_per_round == pytest.approx(4.0 / 3)
+
+
+def test_config_rejects_unknown_scene_and_view() -> None:
+    with pytest.raises(ValueError, match="scene"):
+        BenchmarkConfig(scene="shelf")
+    with pytest.raises(ValueError, match="view"):
+        BenchmarkConfig(view="stereo")
+
+
+def test_one_round_with_the_baseline_end_to_end_is_reproducible(tmp_path: Path) -> None:
+    config = BenchmarkConfig(scene="packed", rounds=1, runs=1, seed=3)
+    a = run_benchmark(config, "baseline", out=tmp_path / "a", progress=False)
+    b = run_benchmark(config, "baseline", out=tmp_path / "b", progress=False)
+    assert a.rounds == 1 and a.attempts >= 1
+    assert 0.0 <= a.gsr["mean"] <= 1.0 and 0.0 <= a.dr["mean"] <= 1.0
+    # Same seed, same planner: the same grasps and outcomes (timings aside).
+    rows = [list(csv.DictReader((tmp_path / d / "grasps.csv").open())) for d in ("a", "b")]
+    strip = [[{k: v for k, v in r.items() if not k.endswith("_s")} for r in rs] for rs in rows]
+    assert strip[0] == strip[1]
+    assert (a.gsr, a.dr) == (b.gsr, b.dr)
+    summary = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert set(summary["gsr"]) == {"mean", "std", "runs"} and set(summary["dr"]) == {"mean", "std", "runs"}
+    rounds = list(csv.DictReader((tmp_path / "a" / "rounds.csv").open()))
+    assert len(rounds) == 1 and int(rounds[0]["successes"]) <= int(rounds[0]["attempts"])
+    for r in rows[0]:
+        assert r["outcome"] in {"success", "collision_pregrasp", "nothing_grasped", "dropped", "table", "no_grasp"}
+
+
+def test_cli_pile_round_with_shared_objects_and_multi_view(tmp_path: Path, shared_objects: Path, capsys) -> None:
+    code = benchmark_main(
+        ["--scene", "pile", "--view", "multi", "--rounds", "1", "--planner", "baseline",
+         "--objects", str(shared_objects), "--out", str(tmp_path), "--no-progress"]
+    )
+    assert code == 0
+    assert "GSR" in capsys.readouterr().out
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["config"]["objects"] == str(shared_objects) and summary["rounds"] == 1
