@@ -19,27 +19,34 @@ import torch
 from torch import Tensor
 
 from .cloud import (
-    Neighbourhoods,
     NeighbourhoodConfig,
+    Neighbourhoods,
     PreprocessConfig,
     PreprocessStats,
     build_neighbourhoods,
     preprocess,
 )
 from .grasp import PANDA, GripperSpec
-from .orbit import hand_rotations, orbit_directions, orbit_logits, table_backoff, tcp_positions, upward_approach_mask
+from .orbit import (
+    hand_rotations,
+    orbit_directions,
+    orbit_logits,
+    table_backoff,
+    tcp_positions,
+    upward_approach_mask,
+)
 from .so3 import matrix_to_quaternion
 
 __all__ = [
-    "DetectionConfig",
-    "Grasps",
-    "Detection",
     "Candidates",
-    "predict_coefficients",
-    "orbit_candidates",
-    "select_grasps",
-    "rotation_nms",
+    "Detection",
+    "DetectionConfig",
     "Detector",
+    "Grasps",
+    "orbit_candidates",
+    "predict_coefficients",
+    "rotation_nms",
+    "select_grasps",
 ]
 
 
@@ -125,7 +132,7 @@ class Grasps:
         """``(G, 4)`` orientations as ``(x, y, z, w)``, ``w >= 0``."""
         return matrix_to_quaternion(torch.from_numpy(self.rotations.astype(np.float64))).numpy()
 
-    def take(self, index: np.ndarray) -> "Grasps":
+    def take(self, index: np.ndarray) -> Grasps:
         return Grasps(**{k: getattr(self, k)[index] for k in self.__dataclass_fields__})
 
 

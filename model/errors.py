@@ -8,12 +8,12 @@ The service maps these to 4xx responses.
 from __future__ import annotations
 
 __all__ = [
-    "OrbitGraspError",
+    "EmptyCloudError",
     "InvalidInputError",
     "NonFiniteError",
-    "EmptyCloudError",
-    "ZeroNormalError",
     "NotEnoughPointsError",
+    "OrbitGraspError",
+    "ZeroNormalError",
 ]
 
 

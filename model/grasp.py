@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["GripperSpec", "PANDA"]
+__all__ = ["PANDA", "GripperSpec"]
 
 
 @dataclass(frozen=True)

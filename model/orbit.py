@@ -17,12 +17,12 @@ from .grasp import PANDA, GripperSpec
 from .so3 import edge_frames, sh_dim, spherical_harmonics
 
 __all__ = [
-    "orbit_directions",
     "hand_rotations",
+    "orbit_directions",
     "orbit_logits",
+    "table_backoff",
     "tcp_positions",
     "upward_approach_mask",
-    "table_backoff",
 ]
 
 

@@ -16,7 +16,7 @@ from torch import Tensor
 
 from .so3 import random_rotations, sh_dim, wigner_D
 
-__all__ = ["Rep", "POINTS", "VECTORS", "INVARIANT", "sh_rep", "assert_equivariant", "TOLERANCE"]
+__all__ = ["INVARIANT", "POINTS", "TOLERANCE", "VECTORS", "Rep", "assert_equivariant", "sh_rep"]
 
 #: Default tolerance of the normalised error ``max|a - b| / max|b|`` per dtype.
 TOLERANCE = {torch.float64: 1e-6, torch.float32: 1e-4, torch.bfloat16: 5e-2, torch.float16: 1e-2}

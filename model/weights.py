@@ -65,7 +65,7 @@ def load_weights(
             config = config_from_dict(json.loads(meta["config"]))
         except (KeyError, ValueError, TypeError) as exc:
             raise WeightsError(f"{path}: bad config in metadata: {exc}") from exc
-        tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open is not a dict)
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
     model = GraspQualityNet(config)
     expected = model.state_dict()
     missing = sorted(set(expected) - set(tensors))

@@ -33,8 +33,14 @@ def _benchmark(argv: list[str]) -> int:
     return benchmark_main(argv)
 
 
+def _datagen(argv: list[str]) -> int:
+    from orbitgrasp.simulator.cli import datagen_main
+
+    return datagen_main(argv)
+
+
 #: Subcommands that own their whole argument list (their parsers live with their code).
-_DELEGATED = {"bench": _bench, "benchmark": _benchmark}
+_DELEGATED = {"bench": _bench, "benchmark": _benchmark, "datagen": _datagen}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("bench", help="time the network's presets (orbitgrasp bench --help for options)")
     sub.add_parser("benchmark", help="clutter-removal benchmark in PyBullet (orbitgrasp benchmark --help)")
+    sub.add_parser("datagen", help="label training grasps in simulation (orbitgrasp datagen --help)")
     return parser
 
 

@@ -42,6 +42,8 @@ from typing import Any
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
+
 from orbitgrasp.model.cloud import PreprocessConfig, preprocess
 from orbitgrasp.model.detection import Grasps, rotation_nms
 from orbitgrasp.model.grasp import PANDA, GripperSpec
@@ -52,7 +54,6 @@ from orbitgrasp.model.orbit import (
     tcp_positions,
     upward_approach_mask,
 )
-from scipy.spatial import cKDTree
 
 from .planners import NOTHING_TO_PLAN, PlanResult, empty_grasps
 

@@ -10,7 +10,10 @@ quirks are handled once:
   keeps only ``contactDistance <= 0`` (touching or penetrating).
 - The EGL renderer (a software plugin here, faster than the tiny renderer) must be loaded
   before any body exists; :class:`World` loads it at connection when ``egl=True`` and
-  falls back to the tiny renderer when the plugin is missing.
+  falls back to the tiny renderer when the plugin is missing. Disconnecting a client
+  that loaded it destroys the process's one EGL context, which breaks (or crashes) the
+  renders of any other live EGL world, so at most one live world per process uses EGL;
+  further worlds render with the tiny renderer (check :attr:`World.egl`).
 
 Poses are 4x4 homogeneous matrices ``T_world_frame`` (metres); quaternions are
 ``(x, y, z, w)`` as in :mod:`orbitgrasp.model.so3` (PyBullet's order too).
@@ -98,6 +101,9 @@ class World:
         gravity: m/s^2 along world z.
     """
 
+    #: Live worlds of this process that loaded the EGL plugin (0 or 1).
+    _egl_live = 0
+
     def __init__(
         self,
         *,
@@ -112,7 +118,10 @@ class World:
         self.solver_iterations = solver_iterations
         self.gravity = gravity
         self.p = bullet_client.BulletClient(pybullet.GUI if gui else pybullet.DIRECT)
-        self.egl = bool(egl and not gui and self._load_egl())
+        self.egl = bool(egl and not gui and World._egl_live == 0 and self._load_egl())
+        if self.egl:
+            World._egl_live += 1
+        self._closed = False
         self.sim_time = 0.0
         self._com_offsets: dict[int, np.ndarray] = {}
         self.reset()
@@ -141,8 +150,13 @@ class World:
         self._com_offsets.clear()
 
     def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
         with contextlib.suppress(Exception):
             self.p.disconnect()
+        if self.egl:
+            World._egl_live -= 1
 
     def __enter__(self) -> Self:
         return self

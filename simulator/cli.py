@@ -1,4 +1,4 @@
-"""Command lines of the simulator: ``orbitgrasp benchmark``."""
+"""Command lines of the simulator: ``orbitgrasp benchmark`` and ``orbitgrasp datagen``."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import logging
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["benchmark_main", "benchmark_parser"]
+__all__ = ["benchmark_main", "benchmark_parser", "datagen_main", "datagen_parser"]
 
 
 def benchmark_parser() -> argparse.ArgumentParser:
@@ -63,4 +63,58 @@ def benchmark_main(argv: Sequence[str] | None = None) -> int:
     print("outcomes: " + json.dumps(summary.failure_reasons))
     if args.out is not None:
         print(f"wrote {args.out / 'summary.json'}")
+    return 0
+
+
+def datagen_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="orbitgrasp datagen",
+        description="Label orbit grasps in simulation into resumable shards (rerun to resume).",
+    )
+    p.add_argument("--scene", choices=["pile", "packed"], default="pile")
+    p.add_argument("--view", choices=["single", "multi"], default="single")
+    p.add_argument("--scenes", type=int, required=True, help="number of scenes")
+    p.add_argument("--out", type=Path, required=True, help="dataset folder (shards, manifest.json)")
+    p.add_argument("--objects", type=Path, default=None,
+                   help="root of a VGN-layout object folder (its <scene>/train split); default: the built-in set")
+    p.add_argument("--hand", default=None, help="hand URDF or 'builtin' (default as for the benchmark)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scenes-per-shard", type=int, default=4)
+    p.add_argument("--points-per-object", type=int, default=20)
+    p.add_argument("--orientations", type=int, default=36)
+    p.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
+    p.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run the shards as Ray tasks on this cluster ('auto', 'ray://host:10001', or 'local')")
+    p.add_argument("--max-shards", type=int, default=None, help="stop after this many new shards")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def datagen_main(argv: Sequence[str] | None = None) -> int:
+    args = datagen_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from .datagen import DatagenConfig, run_datagen
+
+    config = DatagenConfig(
+        scene=args.scene,
+        view=args.view,
+        scenes=args.scenes,
+        seed=args.seed,
+        objects=str(args.objects) if args.objects is not None else None,
+        hand=args.hand,
+        scenes_per_shard=args.scenes_per_shard,
+        points_per_object=args.points_per_object,
+        orientations=args.orientations,
+    )
+    m = run_datagen(config, args.out, workers=args.workers, ray_address=args.ray,
+                    progress=not args.no_progress, max_shards=args.max_shards)
+    for setting, v in m["settings"].items():
+        print(
+            f"{setting}: {v['scenes']} scenes, {v['labels']} labels, positive rate {v['positive_rate']:.3f}, "
+            f"{v['executed_trials']} trials executed"
+        )
+    print(
+        f"shards {m['shards']['done']}/{m['shards']['total']}; {m['labels_per_core_hour']:.0f} labels per core-hour; "
+        f"worker peak RSS {m['max_worker_rss_mb']:.0f} MB; wrote {args.out / 'manifest.json'}"
+    )
     return 0

@@ -21,6 +21,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+
 from orbitgrasp.model.grasp import PANDA, GripperSpec
 
 from .bullet import World, invert, pose, translation

@@ -30,6 +30,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
+from scipy.spatial import cKDTree
+
 from orbitgrasp.model.cloud import (
     PreprocessConfig,
     Workspace,
@@ -40,7 +42,6 @@ from orbitgrasp.model.cloud import (
 )
 from orbitgrasp.model.detection import DetectionConfig, Detector, Grasps
 from orbitgrasp.model.errors import EmptyCloudError, InvalidInputError, NotEnoughPointsError
-from scipy.spatial import cKDTree
 
 if TYPE_CHECKING:
     from typing_extensions import Self

@@ -7,6 +7,7 @@ import json
 import httpx
 import numpy as np
 import pytest
+
 from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
 from orbitgrasp_client import (
     APIConnectionError,

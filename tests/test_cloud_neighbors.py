@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
-import orbitgrasp.model.cloud._neighbors as nbmod
 import pytest
 import torch
+
+import orbitgrasp.model.cloud._neighbors as nbmod
 from orbitgrasp.model.cloud import (
     farthest_point_sampling,
     knn,

@@ -6,6 +6,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+
 from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
 from orbitgrasp.model.cloud import (
     PreprocessConfig,
@@ -163,7 +164,7 @@ def test_sphere_normals_radial_and_towards_camera():
 
 def test_per_point_cameras_orient_each_point_towards_its_own_view():
     center = np.array([0.15, 0.15, 0.1])
-    pts, u = fibonacci_sphere(4000, 0.05, center)
+    pts, _u = fibonacci_sphere(4000, 0.05, center)
     cams = np.where((pts[:, :1] > center[0]), [[1.0, 0.15, 0.1]], [[-1.0, 0.15, 0.1]])
     est = estimate_normals(pts, 0.02, 30, cams)
     assert ((est.normals * (cams - pts)).sum(1) >= 0).all()

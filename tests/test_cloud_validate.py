@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+
 from orbitgrasp.model.cloud import validate_normals, validate_points
 from orbitgrasp.model.errors import (
     EmptyCloudError,

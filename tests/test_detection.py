@@ -57,7 +57,7 @@ def test_grasps_are_ranked_valid_poses(detector, scene):
     assert np.mean(g.rotations[:, 2, 2] < -0.5) > 0.8
     # Poses and quaternions agree.
     q = g.quaternions_xyzw
-    x, y, z, w = q.T
+    _x, y, z, _w = q.T
     r00 = 1 - 2 * (y * y + z * z)
     assert np.allclose(r00, g.rotations[:, 0, 0], atol=1e-6)
     assert np.allclose(g.poses[:, :3, 3], g.positions)

@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+
 from orbitgrasp.model.cloud import NeighbourhoodConfig, build_neighbourhoods
 from orbitgrasp.model.cloud._neighbourhoods import _JUMPED, _OK, _SHORT, _context_window
 from orbitgrasp.model.errors import (

@@ -7,6 +7,7 @@ import json
 
 import pytest
 import torch
+
 from orbitgrasp.model.benchmarks.network import main as bench_main
 from orbitgrasp.model.benchmarks.network import synthetic_neighbourhoods
 from orbitgrasp.model.config import (
@@ -49,7 +50,7 @@ def test_config_round_trip_and_unknown_keys():
     for cfg in PRESETS.values():
         d = json.loads(json.dumps(config_to_dict(cfg)))
         assert config_from_dict(d) == cfg
-    with pytest.raises(ValueError, match="unknown NetworkConfig keys.*bogus"):
+    with pytest.raises(ValueError, match=r"unknown NetworkConfig keys.*bogus"):
         config_from_dict({"lmax": 2, "bogus": 1})
     with pytest.raises(KeyError, match="unknown preset"):
         get_preset("l9m9")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+
 from orbitgrasp.model.cloud import radius_neighbors
 from orbitgrasp.model.nn import (
     DropPath,

@@ -5,8 +5,9 @@ from __future__ import annotations
 import importlib.metadata
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
+
+import tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
 MAPPED = {"orbitgrasp": "orbitgrasp", "orbitgrasp.model": "model", "orbitgrasp.service": "service",

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial import ConvexHull
+
 from orbitgrasp.simulator.bullet import World, invert, pose
 from orbitgrasp.simulator.camera import (
     MULTI_VIEW_POSITIONS,
@@ -20,7 +22,6 @@ from orbitgrasp.simulator.camera import (
 )
 from orbitgrasp.simulator.objects import ObjectSet
 from orbitgrasp.simulator.scene import TABLE_HEIGHT, Scene
-from scipy.spatial import ConvexHull
 
 BOX_SIZE = np.array([0.10, 0.06, 0.04])
 BOX_URDF = """<?xml version="1.0"?>

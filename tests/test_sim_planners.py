@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+
 from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
 from orbitgrasp.model.cloud import PreprocessConfig
 from orbitgrasp.model.detection import DetectionConfig

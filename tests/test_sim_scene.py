@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from orbitgrasp.simulator.bullet import World, pose
 from orbitgrasp.simulator.objects import (
     DEFAULT_COUNTS,
@@ -95,7 +96,7 @@ def test_folder_errors(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match=str(tmp_path / "pile" / "test")):
         ObjectSet.from_folder(tmp_path, "pile", "test")
     (tmp_path / "pile" / "test").mkdir(parents=True)
-    with pytest.raises(ValueError, match="no \\*.urdf"):
+    with pytest.raises(ValueError, match=r"no \*\.urdf"):
         ObjectSet.from_folder(tmp_path, "pile", "test")
     with pytest.raises(ValueError, match="scene"):
         ObjectSet.from_folder(tmp_path, "heap", "test")

@@ -6,12 +6,13 @@ import json
 
 import pytest
 import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+
 from orbitgrasp.model.benchmarks.network import synthetic_neighbourhoods
 from orbitgrasp.model.config import get_preset
 from orbitgrasp.model.network import GraspQualityNet
 from orbitgrasp.model.weights import WeightsError, load_weights, save_weights, sha256_file
-from safetensors import safe_open
-from safetensors.torch import save_file
 
 
 @pytest.fixture
@@ -46,7 +47,7 @@ def test_reserved_metadata_refused(tmp_path, model):
 
 def _rewrite(src, dst, *, tensors=None, meta=None):
     with safe_open(str(src), framework="pt") as f:
-        t = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open is not a dict)
+        t = {k: f.get_tensor(k) for k in f.keys()}
         m = dict(f.metadata())
     t = tensors(t) if tensors else t
     m = meta(m) if meta else m

@@ -438,7 +438,7 @@ def _run_isolated(argv: list[str], presets: list[str], ks: list[int]) -> int:
     import subprocess
 
     base, skip = [], False
-    for i, a in enumerate(argv):  # drop --preset/--k (and their values); children get one of each
+    for _i, a in enumerate(argv):  # drop --preset/--k (and their values); children get one of each
         if skip:
             skip = False
             continue

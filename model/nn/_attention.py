@@ -163,7 +163,8 @@ class EquivariantGraphAttention(nn.Module):
         wigner = edges.wigner_for(dtype) if edges.shared else None  # single-use sets: per chunk
         if self.checkpoint and torch.is_grad_enabled():
             # Recompute each chunk in the backward pass: saves only the chunk inputs.
-            run = lambda *a: checkpoint(self._chunk, *a, use_reentrant=False)
+            def run(*a):
+                return checkpoint(self._chunk, *a, use_reentrant=False)
         else:
             run = self._chunk
         # The radial basis is shared by the blocks on this edge set: stored while small, else per chunk.

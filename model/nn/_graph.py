@@ -148,7 +148,7 @@ def _plan_chunks(dst: Tensor, num_dst: int, chunk_size: int) -> list[tuple[int, 
     offsets[1:] = torch.cumsum(counts, 0)
     cid = offsets[:-1] // max(1, chunk_size)
     starts = torch.nonzero(torch.diff(cid, prepend=cid[:1] - 1)).flatten().tolist()
-    bounds = starts + [num_dst]
+    bounds = [*starts, num_dst]
     off = offsets.tolist()
     return [(off[a], off[b], a, b) for a, b in itertools.pairwise(bounds)]
 

@@ -7,11 +7,11 @@ from torch import Tensor
 
 __all__ = [
     "REFERENCE_AXIS",
-    "edge_frames",
-    "random_rotations",
     "axis_angle_to_matrix",
+    "edge_frames",
     "matrix_to_quaternion",
     "quaternion_to_matrix",
+    "random_rotations",
 ]
 
 #: The axis that :func:`edge_frames` rotates every vector onto: +z, the SH polar axis.

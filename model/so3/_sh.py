@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import math
-from functools import lru_cache
+from functools import cache
 
 import torch
 from torch import Tensor
 
-__all__ = ["spherical_harmonics", "sh_dim", "sh_index", "sh_degrees"]
+__all__ = ["sh_degrees", "sh_dim", "sh_index", "spherical_harmonics"]
 
 
 def sh_dim(lmax: int) -> int:
@@ -28,7 +28,7 @@ def sh_degrees(lmax: int) -> Tensor:
     return torch.cat([torch.full((2 * l + 1,), l, dtype=torch.long) for l in range(lmax + 1)])
 
 
-@lru_cache(maxsize=None)
+@cache
 def _sh_norms(lmax: int) -> tuple[tuple[float, ...], ...]:
     """Normalisation constants ``K_l^m`` (times sqrt(2) for m > 0), flat by (l, m >= 0)."""
     norms = []
@@ -73,7 +73,7 @@ def _sh_components(x: Tensor, y: Tensor, z: Tensor, lmax: int) -> list[Tensor]:
     # cos(m phi) sin^m(theta) and sin(m phi) sin^m(theta) as polynomials in x, y.
     cos_m = [torch.ones_like(x)]
     sin_m = [torch.zeros_like(x)]
-    for m in range(1, lmax + 1):
+    for _ in range(1, lmax + 1):
         c, s = cos_m[-1], sin_m[-1]
         cos_m.append(x * c - y * s)
         sin_m.append(x * s + y * c)

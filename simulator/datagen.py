@@ -1,0 +1,483 @@
+"""Training data: mask-centred orbit grasps labelled by executing them in physics.
+
+For each scene (pile or packed, ``Poisson(4) + 1`` training objects, one random camera or
+the three fixed ones, 0.8 mm point noise): preprocess the observed cloud exactly as at
+inference (training outlier ratio 3.0); for every visible object (the simulator's
+segmentation), ``points_per_object`` contact points spread over it by farthest point
+sampling; for each point, ``orientations`` approaches on its orbit (stratified random);
+each grasp labelled by :func:`~.execution.execute_grasp` -- the benchmark's own execution
+and physics. Cheap rejections come first and record their reason: finger boxes below
+the table (never executed) and a colliding pregrasp (no physics stepped). A label is 1
+only when the fingers lifted the object the contact point lies on.
+
+Scenes are numbered globally; scene ``i`` draws everything from generators seeded with
+``(seed, i)``, so a shard's content does not depend on workers, order or restarts. Shard
+``k`` holds scenes ``[k * scenes_per_shard, (k + 1) * scenes_per_shard)`` and is written
+atomically; a rerun skips shards that exist. The local runner uses all cores by default;
+given a Ray address the same shard tasks run on a Ray cluster.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import multiprocessing as mp
+import os
+import resource
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from orbitgrasp.model.cloud import PreprocessConfig, preprocess
+from orbitgrasp.model.data import REASONS, GraspRecords, Shard, read_shard, shard_name, write_shard
+from orbitgrasp.model.errors import OrbitGraspError
+from orbitgrasp.model.grasp import PANDA
+from orbitgrasp.model.orbit import hand_rotations, orbit_directions, table_backoff, tcp_positions
+
+from .bullet import World, pose
+from .camera import Camera, multi_view, observe, random_view
+from .execution import GraspOutcome, execute_grasp
+from .hand import Hand
+from .objects import resolve
+from .scene import TABLE_HEIGHT, Scene
+
+__all__ = ["DatagenConfig", "ShardStats", "generate_shard", "label_grasps", "label_scene", "run_datagen"]
+
+log = logging.getLogger(__name__)
+
+_REASON = {name: i for i, name in enumerate(REASONS)}
+_OUTCOME_REASON = {
+    GraspOutcome.COLLISION_PREGRASP: "collision_pregrasp",
+    GraspOutcome.NOTHING_GRASPED: "nothing_grasped",
+    GraspOutcome.DROPPED: "dropped",
+    GraspOutcome.TABLE: "table_contact",
+}
+
+
+@dataclass(frozen=True)
+class DatagenConfig:
+    """What to generate. Defaults follow the brief (sections 1 and 3)."""
+
+    scene: str = "pile"
+    view: str = "single"
+    scenes: int = 100
+    seed: int = 0
+    objects: str | None = None  # VGN-layout root (its <scene>/train split); None: built-in set
+    hand: str | None = None  # hand URDF; None: <objects>/panda/hand.urdf if present, else built in
+    scenes_per_shard: int = 4
+    mean_objects: float = 4.0  # objects per scene ~ Poisson(mean) + 1
+    max_objects: int = 10
+    points_per_object: int = 20
+    orientations: int = 36
+    min_object_points: int = 10  # visible points (after preprocessing) for an object to be sampled
+    min_point_height: float = 0.002  # contacts at least this far above the table (m)
+    noise_std: float = 0.0008
+    std_ratio: float = 3.0
+    camera: str = "orbitgrasp"
+
+    def __post_init__(self) -> None:
+        if self.scene not in ("pile", "packed"):
+            raise ValueError(f"scene must be 'pile' or 'packed', got {self.scene!r}")
+        if self.view not in ("single", "multi"):
+            raise ValueError(f"view must be 'single' or 'multi', got {self.view!r}")
+        if self.scenes < 1 or self.scenes_per_shard < 1:
+            raise ValueError("scenes and scenes_per_shard must be >= 1")
+
+    @property
+    def num_shards(self) -> int:
+        return math.ceil(self.scenes / self.scenes_per_shard)
+
+    def shard_scenes(self, index: int) -> range:
+        return range(index * self.scenes_per_shard, min(self.scenes, (index + 1) * self.scenes_per_shard))
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class ShardStats:
+    """Counts and cost of one shard (summed into ``manifest.json``)."""
+
+    index: int
+    scenes: int
+    labels: int
+    positives: int
+    executed: int
+    reasons: dict[str, int]
+    cpu_s: float
+    wall_s: float
+    max_rss_mb: float = 0.0
+
+
+def _hand_urdf(config: DatagenConfig) -> Path | None:
+    if config.hand is not None:
+        return None if config.hand == "builtin" else Path(config.hand)
+    if config.objects is not None and (Path(config.objects) / "panda" / "hand.urdf").exists():
+        return Path(config.objects) / "panda" / "hand.urdf"
+    return None
+
+
+def _camera_dict(camera: Camera) -> dict[str, Any]:
+    k = camera.intrinsics
+    return {
+        "t_world_camera": np.asarray(camera.t_world_camera, dtype=np.float64).reshape(-1).tolist(),
+        "intrinsics": [k.width, k.height, k.fx, k.fy, k.cx, k.cy],
+        "near": camera.near,
+        "far": camera.far,
+    }
+
+
+def _object_points(cloud_points: np.ndarray, obs_points: np.ndarray, obs_bodies: np.ndarray) -> np.ndarray:
+    """Body id under each preprocessed point: that of its nearest observed point."""
+    _, idx = cKDTree(obs_points).query(cloud_points, k=1)
+    return obs_bodies[idx]
+
+
+def label_scene(
+    world: World,
+    config: DatagenConfig,
+    scene_id: int,
+    *,
+    hand_urdf: Path | None = None,
+) -> tuple[dict[str, Any], GraspRecords, int]:
+    """Build scene ``scene_id`` in ``world`` and label its grasps.
+
+    Returns ``(scene entry, records, number of executed trials)``; the entry (JSON-safe)
+    rebuilds the observed cloud: restore the spec, render the cameras, add noise drawn
+    from ``default_rng(noise_seed)``.
+    """
+    rng = np.random.default_rng([config.seed, scene_id])
+    objects_root = Path(config.objects) if config.objects is not None else None
+    object_set = resolve(config.objects, config.scene, "train")
+    world.reset()
+    scene = Scene(world, objects_root)
+    scene.setup_table()
+    count = int(min(config.max_objects, rng.poisson(config.mean_objects) + 1))
+    spec = scene.generate(config.scene, object_set, count, rng, seed=scene_id)
+    placement_of = {b: i for i, b in enumerate(scene.object_bodies())}
+    hand = Hand(world, urdf=hand_urdf)
+    cameras = [random_view(rng, kind=config.camera)] if config.view == "single" else multi_view()
+    noise_seed = int(rng.integers(2**63))
+    obs = observe(world, cameras, noise_std=config.noise_std, rng=np.random.default_rng(noise_seed))
+    entry = {
+        "id": scene_id,
+        "kind": config.scene,
+        "view": config.view,
+        "spec": spec.to_dict(),
+        "cameras": [_camera_dict(c) for c in cameras],
+        "noise_std": config.noise_std,
+        "noise_seed": noise_seed,
+        "renderer": "egl" if world.egl else "tiny",
+        "std_ratio": config.std_ratio,
+    }
+    try:
+        cloud = preprocess(
+            obs.points,
+            camera_position=obs.point_camera_positions,
+            config=PreprocessConfig.benchmark(std_ratio=config.std_ratio),
+        )
+    except OrbitGraspError:
+        return entry, GraspRecords.empty(), 0
+    bodies = _object_points(cloud.points, obs.points, obs.bodies)
+    high = cloud.points[:, 2] > TABLE_HEIGHT + config.min_point_height
+    gen = torch.Generator().manual_seed(int(rng.integers(2**63)))
+
+    parts: list[GraspRecords] = []
+    executed = 0
+    state = world.save_state()
+    for body in scene.object_bodies():
+        rows = np.flatnonzero((bodies == body) & high)
+        if rows.size < config.min_object_points:
+            continue
+        pts = torch.from_numpy(cloud.points[rows]).double()
+        k = min(config.points_per_object, rows.size)
+        start = int(rng.integers(rows.size))
+        chosen = _fps_from(pts, k, start)
+        contacts = pts[chosen]
+        normals = torch.from_numpy(cloud.normals[rows[chosen]]).double()
+        normals = normals / normals.norm(dim=1, keepdim=True)
+        approaches = orbit_directions(normals, config.orientations, generator=gen)  # (k, A, 3)
+        label, reason, n_exec = label_grasps(
+            world, hand, contacts, normals, approaches, target=body, static_bodies={scene.table}, state=state
+        )
+        executed += n_exec
+        n = k * config.orientations
+        parts.append(
+            GraspRecords(
+                scene=np.zeros(n, np.int32),
+                object=np.full(n, placement_of[body], np.int16),
+                point=contacts[:, None, :].expand(-1, config.orientations, -1).reshape(-1, 3).numpy(),
+                normal=normals[:, None, :].expand(-1, config.orientations, -1).reshape(-1, 3).numpy(),
+                approach=approaches.reshape(-1, 3).numpy(),
+                label=label.reshape(-1),
+                reason=reason.reshape(-1),
+            )
+        )
+    world.remove_state(state)
+    return entry, GraspRecords.concatenate(parts), executed
+
+
+def label_grasps(
+    world: World,
+    hand: Hand,
+    contacts: torch.Tensor,
+    normals: torch.Tensor,
+    approaches: torch.Tensor,
+    *,
+    target: int,
+    static_bodies: set[int],
+    state: int,
+    table_height: float = TABLE_HEIGHT,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Label orbit grasps on one object by executing them.
+
+    Args:
+        contacts, normals: ``(K, 3)`` float64 contact points and unit outward normals.
+        approaches: ``(K, A, 3)`` unit approach directions on each contact's orbit.
+        target: the body the contacts lie on; only lifting it is a success.
+        state: a saved world state to return to after each executed trial.
+
+    Returns:
+        ``(label (K, A) uint8, reason (K, A) uint8 index into REASONS, executed trials)``.
+    """
+    k, a = approaches.shape[:2]
+    rotations = hand_rotations(normals, approaches)  # (K, A, 3, 3)
+    tcps = tcp_positions(contacts, normals)[:, None, :].expand(-1, a, -1)
+    tcps, valid = table_backoff(tcps, rotations, table_height)
+    reason = np.full((k, a), _REASON["table"], dtype=np.uint8)
+    label = np.zeros((k, a), dtype=np.uint8)
+    executed = 0
+    for i, j in zip(*np.nonzero(valid.numpy())):
+        t_grasp = pose(tcps[i, j].numpy(), rotations[i, j].numpy())
+        result = execute_grasp(world, hand, t_grasp, static_bodies=static_bodies, remove_held=False)
+        if result.outcome is GraspOutcome.COLLISION_PREGRASP:
+            reason[i, j] = _REASON["collision_pregrasp"]  # nothing moved: no restore needed
+            continue
+        executed += 1
+        if result.success:
+            ok = result.body == target
+            label[i, j] = 1 if ok else 0
+            reason[i, j] = _REASON["success" if ok else "wrong_object"]
+        else:
+            reason[i, j] = _REASON[_OUTCOME_REASON[result.outcome]]
+        world.restore_state(state)
+    return label, reason, executed
+
+
+def _fps_from(points: torch.Tensor, k: int, start: int) -> torch.Tensor:
+    """``k`` farthest-point-sampled row indices of ``points`` (N, 3), starting at ``start``."""
+    n = points.shape[0]
+    if k >= n:
+        return torch.arange(n)
+    chosen = torch.empty(k, dtype=torch.long)
+    dist = torch.full((n,), float("inf"), dtype=points.dtype)
+    cur = start
+    for i in range(k):
+        chosen[i] = cur
+        dist = torch.minimum(dist, ((points - points[cur]) ** 2).sum(1))
+        cur = int(torch.argmax(dist))
+    return chosen
+
+
+def generate_shard(config: DatagenConfig, index: int) -> tuple[Shard, ShardStats]:
+    """Label the scenes of shard ``index`` in a fresh world (EGL unless this process
+    already has a live EGL world; the renderer is recorded per scene)."""
+    torch.set_num_threads(1)
+    t0, c0 = time.perf_counter(), time.process_time()
+    entries, parts, executed = [], [], 0
+    with World() as world:
+        for local, scene_id in enumerate(config.shard_scenes(index)):
+            entry, records, n_exec = label_scene(world, config, scene_id, hand_urdf=_hand_urdf(config))
+            records.scene[:] = local
+            entries.append(entry)
+            parts.append(records)
+            executed += n_exec
+    records = GraspRecords.concatenate(parts)
+    reasons = {name: int((records.reason == i).sum()) for i, name in enumerate(REASONS)}
+    stats = ShardStats(
+        index=index,
+        scenes=len(entries),
+        labels=len(records),
+        positives=int(records.label.sum()),
+        executed=executed,
+        reasons=reasons,
+        cpu_s=time.process_time() - c0,
+        wall_s=time.perf_counter() - t0,
+        max_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    )
+    return Shard(scenes=entries, records=records), stats
+
+
+def _stats_of(shard: Shard, index: int) -> ShardStats:
+    r = shard.records
+    reasons = {name: int((r.reason == i).sum()) for i, name in enumerate(REASONS)}
+    meta = shard.scenes[0].get("_stats", {}) if shard.scenes else {}
+    return ShardStats(
+        index=index,
+        scenes=len(shard.scenes),
+        labels=len(r),
+        positives=int(r.label.sum()),
+        executed=int(meta.get("executed", 0)),
+        reasons=reasons,
+        cpu_s=float(meta.get("cpu_s", 0.0)),
+        wall_s=float(meta.get("wall_s", 0.0)),
+        max_rss_mb=float(meta.get("max_rss_mb", 0.0)),
+    )
+
+
+def _finished(out: Path, index: int) -> Shard | None:
+    path = out / shard_name(index)
+    if not path.exists():
+        return None
+    try:
+        return read_shard(path)
+    except (OSError, ValueError) as exc:  # unreadable: regenerate it
+        log.warning("regenerating %s: %s", path, exc)
+        return None
+
+
+def _store(out: Path, shard: Shard, stats: ShardStats) -> None:
+    # The cost of a shard travels inside it, so the manifest can be rebuilt from the files.
+    if shard.scenes:
+        shard.scenes[0]["_stats"] = {
+            "executed": stats.executed,
+            "cpu_s": stats.cpu_s,
+            "wall_s": stats.wall_s,
+            "max_rss_mb": stats.max_rss_mb,
+        }
+    write_shard(out / shard_name(stats.index), shard)
+
+
+def _local_tasks(config: DatagenConfig, pending: list[int], workers: int) -> Iterator[tuple[Shard, ShardStats]]:
+    if workers <= 1:
+        for i in pending:
+            yield generate_shard(config, i)
+        return
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(workers, maxtasksperchild=50) as pool:
+        yield from pool.imap_unordered(_generate_star, [(config, i) for i in pending])
+
+
+def _generate_star(args: tuple[DatagenConfig, int]) -> tuple[Shard, ShardStats]:
+    return generate_shard(*args)
+
+
+def _ray_tasks(config: DatagenConfig, pending: list[int], address: str) -> Iterator[tuple[Shard, ShardStats]]:
+    try:
+        import ray
+    except ImportError as exc:  # pragma: no cover - depends on the extra
+        raise RuntimeError("--ray needs the 'ray' extra: pip install 'orbitgrasp[ray]'") from exc
+    started = False
+    if not ray.is_initialized():
+        ray.init(address=None if address == "local" else address, include_dashboard=False, log_to_driver=False)
+        started = True
+    try:
+        task = ray.remote(num_cpus=1)(generate_shard)
+        refs = [task.remote(config, i) for i in pending]
+        while refs:
+            done, refs = ray.wait(refs, num_returns=1)
+            yield ray.get(done[0])
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_datagen(
+    config: DatagenConfig,
+    out: Path,
+    *,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    progress: bool = True,
+    max_shards: int | None = None,
+) -> dict[str, Any]:
+    """Generate every missing shard of ``config`` under ``out``; write and return the manifest.
+
+    Args:
+        workers: local processes (default: all cores); ignored with ``ray_address``.
+        ray_address: a Ray cluster address (``"auto"``, ``"ray://host:10001"``) or
+            ``"local"`` for a local Ray instance; shards become Ray tasks.
+        max_shards: stop after this many new shards (for time-boxed runs; rerun to go on).
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    config_path = out / "config.json"
+    if config_path.exists():
+        previous = json.loads(config_path.read_text())
+        if previous != config.to_dict():
+            raise ValueError(f"{out} holds a different job ({config_path}); use another folder")
+    else:
+        config_path.write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+
+    stats: dict[int, ShardStats] = {}
+    pending = []
+    for i in range(config.num_shards):
+        shard = _finished(out, i)
+        if shard is None:
+            pending.append(i)
+        else:
+            stats[i] = _stats_of(shard, i)
+    if max_shards is not None:
+        pending = pending[:max_shards]
+    workers = workers or os.cpu_count() or 1
+    tasks: Iterable[tuple[Shard, ShardStats]]
+    tasks = _ray_tasks(config, pending, ray_address) if ray_address else _local_tasks(config, pending, workers)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=config.num_shards, initial=len(stats), desc=f"datagen {config.scene}/{config.view}", unit="shard")
+    try:
+        for shard, st in tasks:
+            _store(out, shard, st)
+            stats[st.index] = st
+            if bar is not None:
+                labels = sum(s.labels for s in stats.values())
+                pos = sum(s.positives for s in stats.values())
+                bar.set_postfix(labels=labels, positive=f"{pos / max(1, labels):.3f}")
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    manifest = _manifest(config, stats)
+    tmp = out / "manifest.json.tmp"
+    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
+    os.replace(tmp, out / "manifest.json")
+    return manifest
+
+
+def _manifest(config: DatagenConfig, stats: dict[int, ShardStats]) -> dict[str, Any]:
+    done = [stats[i] for i in sorted(stats)]
+    labels = sum(s.labels for s in done)
+    positives = sum(s.positives for s in done)
+    cpu = sum(s.cpu_s for s in done)
+    reasons: dict[str, int] = {name: 0 for name in REASONS}
+    for s in done:
+        for k, v in s.reasons.items():
+            reasons[k] = reasons.get(k, 0) + v
+    setting = f"{config.scene}/{config.view}"
+    return {
+        "config": config.to_dict(),
+        "shards": {"done": len(done), "total": config.num_shards, "files": [shard_name(s.index) for s in done]},
+        "settings": {
+            setting: {
+                "scenes": sum(s.scenes for s in done),
+                "labels": labels,
+                "positives": positives,
+                "positive_rate": positives / labels if labels else 0.0,
+                "executed_trials": sum(s.executed for s in done),
+                "reasons": reasons,
+            }
+        },
+        "cpu_hours": cpu / 3600.0,
+        "labels_per_core_hour": labels / (cpu / 3600.0) if cpu > 0 else 0.0,
+        "max_worker_rss_mb": max((s.max_rss_mb for s in done), default=0.0),
+        "gripper": {"max_opening": PANDA.max_opening, "tcp_offset": PANDA.tcp_offset},
+    }

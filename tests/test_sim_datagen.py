@@ -1,0 +1,173 @@
+"""Training-data generation: shards, resume after a kill, reproducibility, labels, Ray."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from orbitgrasp.model.data import REASONS, GraspRecords, Shard, read_shard, shard_name, write_shard
+from orbitgrasp.simulator.bullet import World, pose
+from orbitgrasp.simulator.datagen import DatagenConfig, label_grasps, run_datagen
+from orbitgrasp.simulator.hand import Hand
+
+# Small but real: built-in objects, few contacts and orientations per object.
+SMALL = DatagenConfig(scene="packed", scenes=3, scenes_per_shard=1, points_per_object=3, orientations=6, seed=7)
+
+
+def _arrays(folder: Path) -> dict[str, np.ndarray]:
+    shards = [read_shard(folder / shard_name(i)) for i in range(SMALL.num_shards)]
+    recs = GraspRecords.concatenate([s.records for s in shards])
+    ids = [e["id"] for s in shards for e in s.scenes]
+    return {"ids": np.array(ids), **{k: getattr(recs, k) for k in ("point", "normal", "approach", "label", "reason")}}
+
+
+def test_shard_round_trip_is_atomic_and_pickle_free(tmp_path: Path) -> None:
+    recs = GraspRecords(
+        scene=[0, 0], object=[1, 2], point=np.ones((2, 3)), normal=np.eye(3)[:2], approach=np.eye(3)[1:],
+        label=[1, 0], reason=[0, 2],
+    )
+    path = tmp_path / shard_name(3)
+    write_shard(path, Shard(scenes=[{"id": 12}], records=recs))
+    back = read_shard(path)
+    assert back.scenes == [{"id": 12}] and back.records.label.tolist() == [1, 0]
+    assert list(tmp_path.iterdir()) == [path]  # no temporary left behind
+    with pytest.raises(ValueError, match="scene"):
+        write_shard(path, Shard(scenes=[], records=recs))
+    assert read_shard(path).scenes == [{"id": 12}]  # a failed write left the old file intact
+    with pytest.raises(ValueError, match="reason"):
+        GraspRecords(scene=[0], object=[0], point=np.zeros((1, 3)), normal=np.zeros((1, 3)),
+                     approach=np.zeros((1, 3)), label=[0], reason=[len(REASONS)])
+
+
+def test_one_scene_job_gives_a_valid_shard_and_manifest(tmp_path: Path) -> None:
+    config = replace(SMALL, scenes=1)
+    m = run_datagen(config, tmp_path, workers=1, progress=False)
+    shard = read_shard(tmp_path / shard_name(0))
+    r = shard.records
+    assert len(shard.scenes) == 1 and shard.scenes[0]["id"] == 0 and len(r) > 0
+    np.testing.assert_allclose(np.linalg.norm(r.normal, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.abs((r.normal * r.approach).sum(1)), 0.0, atol=1e-5)
+    assert ((r.label == 1) == (r.reason == REASONS.index("success"))).all()
+    assert (r.point[:, 2] > 0.05).all()
+    entry = shard.scenes[0]
+    assert entry["spec"]["kind"] == "packed" and len(entry["cameras"]) == 1
+    assert len(entry["cameras"][0]["t_world_camera"]) == 16
+    setting = m["settings"]["packed/single"]
+    assert setting["labels"] == len(r) and setting["positives"] == int(r.label.sum())
+    assert sum(setting["reasons"].values()) == len(r)
+    # (Peak RSS here is the test process's own, not a worker's: only its presence is checked.)
+    assert m["labels_per_core_hour"] > 0 and m["max_worker_rss_mb"] > 0
+    assert json.loads((tmp_path / "manifest.json").read_text()) == m
+
+
+def test_killed_job_resumes_without_duplicates_or_loss(tmp_path: Path) -> None:
+    killed, unbroken = tmp_path / "killed", tmp_path / "unbroken"
+    cmd = [str(Path(sys.executable).parent / "orbitgrasp"), "datagen", "--scene", "packed", "--scenes", "3",
+           "--scenes-per-shard", "1", "--points-per-object", "3", "--orientations", "6", "--seed", "7",
+           "--workers", "1", "--no-progress", "--out"]
+    proc = subprocess.Popen([*cmd, str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (killed / shard_name(0)).exists():
+            assert proc.poll() is None, "datagen exited before writing a shard"
+            assert time.monotonic() < deadline, "no shard after 120 s"
+            time.sleep(0.05)
+        os.killpg(proc.pid, signal.SIGKILL)  # midway: shard 0 done, shard 1 in progress
+    finally:
+        proc.wait()
+    assert not (killed / shard_name(2)).exists()
+    run_datagen(SMALL, killed, workers=1, progress=False)
+    run_datagen(SMALL, unbroken, workers=1, progress=False)
+    a, b = _arrays(killed), _arrays(unbroken)
+    assert a["ids"].tolist() == [0, 1, 2]  # every scene once
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])  # same labels as an unbroken run of the seed
+    assert not list(killed.glob("*.tmp"))
+    # A rerun of a finished job generates nothing and keeps the files.
+    before = {p.name: p.stat().st_mtime_ns for p in killed.glob("shard-*.npz")}
+    run_datagen(SMALL, killed, workers=1, progress=False)
+    assert {p.name: p.stat().st_mtime_ns for p in killed.glob("shard-*.npz")} == before
+
+
+def test_a_folder_holding_another_job_is_refused(tmp_path: Path) -> None:
+    run_datagen(replace(SMALL, scenes=1), tmp_path, workers=1, progress=False)
+    with pytest.raises(ValueError, match="different job"):
+        run_datagen(replace(SMALL, scenes=1, seed=8), tmp_path, workers=1, progress=False)
+
+
+def _box_world(tmp_path: Path):
+    world = World()
+    table = tmp_path / "table.urdf"
+    table.write_text(
+        '<?xml version="1.0"?><robot name="t"><link name="t"><inertial><mass value="0"/>'
+        '<inertia ixx="0" ixy="0" ixz="0" iyy="0" iyz="0" izz="0"/></inertial><collision>'
+        '<origin xyz="0 0 -0.01"/><geometry><box size="1 1 0.02"/></geometry></collision></link></robot>'
+    )
+    box = tmp_path / "box.urdf"
+    box.write_text(
+        '<?xml version="1.0"?><robot name="b"><link name="b"><inertial><mass value="0.5"/>'
+        '<inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/></inertial><collision>'
+        '<geometry><box size="0.05 0.05 0.08"/></geometry></collision></link></robot>'
+    )
+    t = world.load_urdf(table, pose((0.15, 0.15, 0.05)), fixed=True)
+    b = world.load_urdf(box, pose((0.15, 0.15, 0.0905)))
+    world.set_dynamics(b, lateralFriction=1.0)
+    world.step(60)
+    return world, t, b
+
+
+def test_known_good_grasp_is_positive_and_colliding_ones_negative(tmp_path: Path) -> None:
+    world, table, box = _box_world(tmp_path)
+    hand = Hand(world)
+    state = world.save_state()
+    # Contact on the box's +y face, 3 cm below its top; normal +y.
+    contacts = torch.tensor([[0.15, 0.175, 0.10]], dtype=torch.float64)
+    normals = torch.tensor([[0.0, 1.0, 0.0]], dtype=torch.float64)
+    approaches = torch.tensor([[
+        [0.0, 0.0, -1.0],  # top-down: the fingers straddle the box
+        [-1.0, 0.0, 0.0],  # from +x, horizontal: also fine
+        [0.0, 0.0, 1.0],   # from below: the hand is under the table
+    ]], dtype=torch.float64)
+    label, reason, executed = label_grasps(
+        world, hand, contacts, normals, approaches, target=box, static_bodies={table}, state=state
+    )
+    names = [REASONS[i] for i in reason[0]]
+    assert label[0].tolist() == [1, 1, 0], names
+    assert names[2] in ("table", "collision_pregrasp")
+    assert executed == 2
+    # Labelling left the scene as it was.
+    np.testing.assert_allclose(world.position(box), (0.15, 0.15, 0.09), atol=2e-3)
+    # A contact in the middle of the top face, closing vertically: the lower finger
+    # would be 7 cm below the top, inside the box and the table.
+    top = torch.tensor([[0.15, 0.15, 0.13]], dtype=torch.float64)
+    up = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64)
+    side = torch.tensor([[[1.0, 0.0, 0.0]]], dtype=torch.float64)
+    label, reason, _ = label_grasps(world, hand, top, up, side, target=box, static_bodies={table}, state=state)
+    assert label.tolist() == [[0]] and REASONS[reason[0, 0]] in ("table", "collision_pregrasp")
+    world.close()
+
+
+def test_ray_runner_matches_the_local_runner(tmp_path: Path) -> None:
+    ray = pytest.importorskip("ray")
+    config = replace(SMALL, scenes=2)
+    run_datagen(config, tmp_path / "local", workers=1, progress=False)
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        run_datagen(config, tmp_path / "ray", ray_address="auto", progress=False)
+    finally:
+        ray.shutdown()
+    for i in range(config.num_shards):
+        a, b = read_shard(tmp_path / "local" / shard_name(i)), read_shard(tmp_path / "ray" / shard_name(i))
+        for k in ("point", "approach", "label", "reason"):
+            np.testing.assert_array_equal(getattr(a.records, k), getattr(b.records, k))
