@@ -39,8 +39,26 @@ def _datagen(argv: list[str]) -> int:
     return datagen_main(argv)
 
 
+def _prepare(argv: list[str]) -> int:
+    from orbitgrasp.simulator.cli import prepare_main
+
+    return prepare_main(argv)
+
+
+def _train(argv: list[str]) -> int:
+    from orbitgrasp.model.training.cli import main as train_main
+
+    return train_main(argv)
+
+
 #: Subcommands that own their whole argument list (their parsers live with their code).
-_DELEGATED = {"bench": _bench, "benchmark": _benchmark, "datagen": _datagen}
+_DELEGATED = {
+    "bench": _bench,
+    "benchmark": _benchmark,
+    "datagen": _datagen,
+    "prepare": _prepare,
+    "train": _train,
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,6 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("bench", help="time the network's presets (orbitgrasp bench --help for options)")
     sub.add_parser("benchmark", help="clutter-removal benchmark in PyBullet (orbitgrasp benchmark --help)")
     sub.add_parser("datagen", help="label training grasps in simulation (orbitgrasp datagen --help)")
+    sub.add_parser("prepare", help="rebuild the clouds of datagen shards into a training bundle")
+    sub.add_parser("train", help="train the network on a bundle (orbitgrasp train --help)")
     return parser
 
 

@@ -8,7 +8,7 @@ import logging
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["benchmark_main", "benchmark_parser", "datagen_main", "datagen_parser"]
+__all__ = ["benchmark_main", "benchmark_parser", "datagen_main", "datagen_parser", "prepare_main"]
 
 
 def benchmark_parser() -> argparse.ArgumentParser:
@@ -117,4 +117,24 @@ def datagen_main(argv: Sequence[str] | None = None) -> int:
         f"shards {m['shards']['done']}/{m['shards']['total']}; {m['labels_per_core_hour']:.0f} labels per core-hour; "
         f"worker peak RSS {m['max_worker_rss_mb']:.0f} MB; wrote {args.out / 'manifest.json'}"
     )
+    return 0
+
+
+def prepare_main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="orbitgrasp prepare",
+        description="Rebuild the observed clouds of datagen shards from their scene specs into one "
+        "training bundle (.npz) that training reads without the simulator.",
+    )
+    p.add_argument("--data", type=Path, nargs="+", required=True, help="datagen output folders")
+    p.add_argument("--out", type=Path, required=True, help="bundle file to write (.npz)")
+    p.add_argument("--objects", type=Path, default=None, help="object root the data was generated with")
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from .prepare import prepare_bundle
+
+    b = prepare_bundle(args.data, args.out, objects_root=args.objects, progress=not args.no_progress)
+    print(f"{args.out}: {b.num_scenes} scenes, {len(b.label)} grasps, {int(b.label.sum())} positive, "
+          f"{len(b.points)} cloud points")
     return 0

@@ -171,3 +171,21 @@ def test_ray_runner_matches_the_local_runner(tmp_path: Path) -> None:
         a, b = read_shard(tmp_path / "local" / shard_name(i)), read_shard(tmp_path / "ray" / shard_name(i))
         for k in ("point", "approach", "label", "reason"):
             np.testing.assert_array_equal(getattr(a.records, k), getattr(b.records, k))
+
+
+def test_prepared_bundle_rebuilds_every_cloud_from_its_spec(tmp_path: Path) -> None:
+    from orbitgrasp.model.data.bundle import TrainingBundle
+    from orbitgrasp.simulator.prepare import prepare_bundle
+
+    config = replace(SMALL, scenes=2)
+    run_datagen(config, tmp_path / "data", workers=1, progress=False)
+    shards = [read_shard(tmp_path / "data" / shard_name(i)) for i in range(config.num_shards)]
+    bundle = prepare_bundle([tmp_path / "data"], tmp_path / "bundle.npz", progress=False)
+    back = TrainingBundle.load(tmp_path / "bundle.npz")
+    # Every labelled contact is a point of its rebuilt cloud, and all labels made it.
+    recs = GraspRecords.concatenate([s.records for s in shards])
+    assert back.num_scenes == 2 and len(back.label) == len(recs)
+    np.testing.assert_array_equal(back.label, recs.label)
+    contacts = np.concatenate([back.cloud(s)[0][back.grasp_row[back.grasp_scene == s]] for s in range(2)])
+    np.testing.assert_allclose(contacts, recs.point, atol=1e-6)
+    assert bundle.num_scenes == back.num_scenes

@@ -1,0 +1,66 @@
+"""``orbitgrasp train``: one self-contained command from a bundle to weights and a log."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from collections.abc import Sequence
+from dataclasses import fields
+from pathlib import Path
+
+from .trainer import TrainConfig
+
+__all__ = ["main", "parser"]
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="orbitgrasp train",
+        description="Train the grasp-quality network on a bundle (orbitgrasp prepare makes one). "
+        "Rerun the same command to resume from the run folder's checkpoint.",
+    )
+    p.add_argument("--data", type=Path, required=True, help="training bundle (.npz)")
+    p.add_argument("--out", type=Path, required=True, help="run folder (checkpoint, log.csv, curves.png, weights)")
+    d = TrainConfig()
+    p.add_argument("--preset", default=d.preset)
+    p.add_argument("--steps", type=int, default=d.steps)
+    p.add_argument("--batch-size", type=int, default=d.batch_size, help="neighbourhoods per step")
+    p.add_argument("--lr", type=float, default=d.lr)
+    p.add_argument("--weight-decay", type=float, default=d.weight_decay)
+    p.add_argument("--warmup-steps", type=int, default=d.warmup_steps)
+    p.add_argument("--val-fraction", type=float, default=d.val_fraction)
+    p.add_argument("--val-every", type=int, default=d.val_every)
+    p.add_argument("--log-every", type=int, default=d.log_every)
+    p.add_argument("--checkpoint-minutes", type=float, default=d.checkpoint_minutes)
+    p.add_argument("--no-augment", action="store_true")
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--device", default="cuda" if _cuda() else "cpu")
+    p.add_argument("--threads", type=int, default=None, help="CPU threads for torch")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many more steps (resume later)")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def _cuda() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from orbitgrasp.model.data.bundle import TrainingBundle
+
+    from .trainer import Trainer
+
+    names = {f.name for f in fields(TrainConfig)}
+    values = {k: v for k, v in vars(args).items() if k in names}
+    config = TrainConfig(**values, augment=not args.no_augment)
+    bundle = TrainingBundle.load(args.data)
+    trainer = Trainer(bundle, args.out, config)
+    card = trainer.fit(progress=not args.no_progress, max_steps=args.max_steps)
+    print(json.dumps({"step": card["training"]["steps_done"], "validation": card["validation"],
+                      "weights": str(args.out / "model.safetensors"), "sha256": card["sha256"]}, indent=2))
+    return 0

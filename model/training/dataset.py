@@ -1,0 +1,115 @@
+"""Training examples: one neighbourhood per labelled object, its grasps as orbit targets.
+
+An example is cut from a bundle scene (:class:`~orbitgrasp.model.data.bundle.TrainingBundle`)
+around the centre of one object's labelled contacts (the mask centre): the same
+:func:`~orbitgrasp.model.cloud.build_neighbourhoods` the detector uses, with that centre
+given (object-centric mode), so the network sees training contexts built like
+inference contexts. The targets are the object's grasps whose contact lies in the inner
+ball: ``(row in the neighbourhood, approach, label)``.
+
+Augmentation: a rotation about world z of the mean-centred points, normals and
+approaches. (The network is exactly rotation-equivariant, so this only exercises its
+numerics; it is kept because it is cheap and the reference recipe includes it.)
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from orbitgrasp.model.cloud import NeighbourhoodConfig, build_neighbourhoods
+from orbitgrasp.model.data.bundle import TrainingBundle
+from orbitgrasp.model.errors import OrbitGraspError
+
+__all__ = ["Example", "build_examples", "rotate_about_z", "split_scenes"]
+
+
+@dataclass
+class Example:
+    """One neighbourhood and its labelled grasps (CPU tensors, float32).
+
+    Attributes:
+        points: ``(P, 3)`` mean-centred context points; ``normals`` ``(P, 3)``.
+        rows: ``(G,)`` int64 row (in ``points``) of each grasp's contact.
+        approaches: ``(G, 3)`` unit approach directions; ``labels`` ``(G,)`` float 0/1.
+        scene: bundle scene index; ``object``: placement index.
+    """
+
+    points: Tensor
+    normals: Tensor
+    rows: Tensor
+    approaches: Tensor
+    labels: Tensor
+    scene: int
+    object: int
+
+    @property
+    def positives(self) -> int:
+        return int(self.labels.sum())
+
+
+def split_scenes(num_scenes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Scene indices ``(train, val)``: a seeded split by scene, so no scene is in both."""
+    order = np.random.default_rng(seed).permutation(num_scenes)
+    n_val = round(val_fraction * num_scenes) if num_scenes > 1 else 0
+    n_val = min(max(n_val, 1 if val_fraction > 0 and num_scenes > 1 else 0), num_scenes - 1)
+    return np.sort(order[n_val:]), np.sort(order[:n_val])
+
+
+def build_examples(
+    bundle: TrainingBundle,
+    scenes: np.ndarray,
+    *,
+    table_height: float = 0.05,
+    config: NeighbourhoodConfig = NeighbourhoodConfig(),
+) -> list[Example]:
+    """One example per (scene, object) with labels, in scene/object order."""
+    out: list[Example] = []
+    for s in scenes.tolist():
+        pts, nrm = bundle.cloud(s)
+        sel = np.flatnonzero(bundle.grasp_scene == s)
+        for obj in np.unique(bundle.grasp_object[sel]).tolist():
+            g = sel[bundle.grasp_object[sel] == obj]
+            rows_scene = bundle.grasp_row[g].astype(np.int64)
+            centre = pts[np.unique(rows_scene)].mean(axis=0, keepdims=True)
+            try:
+                hood = build_neighbourhoods(pts, nrm, table_height=table_height, config=config, centers=centre)
+            except OrbitGraspError:
+                continue
+            inner_rows = torch.nonzero(hood.inner).flatten()
+            lookup = {int(r): i for i, r in zip(inner_rows.tolist(), hood.scene_index[inner_rows].tolist())}
+            keep = [i for i, r in enumerate(rows_scene.tolist()) if r in lookup]
+            if not keep:
+                continue
+            k = np.asarray(keep)
+            out.append(
+                Example(
+                    points=hood.points.float(),
+                    normals=hood.normals.float(),
+                    rows=torch.tensor([lookup[int(r)] for r in rows_scene[k]], dtype=torch.int64),
+                    approaches=torch.from_numpy(bundle.approach[g[k]]).float(),
+                    labels=torch.from_numpy(bundle.label[g[k]].astype(np.float32)),
+                    scene=s,
+                    object=int(obj),
+                )
+            )
+    return out
+
+
+def rotate_about_z(example: Example, angle: float) -> Example:
+    """The example rotated by ``angle`` (radians) about world z."""
+    c, s = math.cos(angle), math.sin(angle)
+    r = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=example.points.dtype)
+    return Example(
+        points=example.points @ r.T,
+        normals=example.normals @ r.T,
+        rows=example.rows,
+        approaches=example.approaches @ r.T,
+        labels=example.labels,
+        scene=example.scene,
+        object=example.object,
+    )

@@ -1,0 +1,379 @@
+"""Training the grasp-quality network on a bundle: BCE on orbit logits, resumable.
+
+Recipe (brief, section 1): binary cross-entropy of ``f_p(approach)`` against the label,
+positives and negatives balanced per neighbourhood (each class's mean loss weighted
+one half); AdamW (lr 1e-4, weight decay 3e-4), a linear warm-up then a cosine schedule to
+1% of the learning rate; gradient-norm clipping; dropout as configured in the preset.
+
+Resumable and reproducible: the example order of epoch ``e`` comes from ``(seed, e)``,
+each step's augmentation from ``(seed, step)``, and the checkpoint holds the model,
+optimizer, scheduler, step and torch's RNG state, so a run killed and resumed reaches
+the same weights as an unbroken one. Checkpoints are written atomically every
+``checkpoint_minutes`` and at exit (also on SIGINT/SIGTERM), and read back with
+``torch.load(weights_only=True)``.
+
+Outputs in the run folder: ``checkpoint.pt``, ``log.csv`` (one row per logged step and
+per validation), ``curves.png`` (with matplotlib), ``model.safetensors`` (the final
+weights with a model card in its metadata) and ``card.json``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+import signal
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from orbitgrasp.model.config import DEFAULT_PRESET, config_to_dict, get_preset
+from orbitgrasp.model.data.bundle import TrainingBundle
+from orbitgrasp.model.network import GraspQualityNet
+from orbitgrasp.model.orbit import orbit_logits
+from orbitgrasp.model.weights import save_weights, sha256_file
+
+from .dataset import Example, build_examples, rotate_about_z, split_scenes
+
+__all__ = ["TrainConfig", "Trainer", "average_precision", "balanced_bce"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of a training run (defaults: the reference recipe, CPU)."""
+
+    preset: str = DEFAULT_PRESET
+    steps: int = 2000
+    batch_size: int = 1  # neighbourhoods per optimizer step
+    lr: float = 1e-4
+    weight_decay: float = 3e-4
+    warmup_steps: int = 50
+    final_lr_fraction: float = 0.01
+    grad_clip: float = 1.0
+    val_fraction: float = 0.1
+    val_every: int = 200
+    log_every: int = 10
+    checkpoint_minutes: float = 5.0
+    augment: bool = True
+    seed: int = 0
+    device: str = "cpu"
+    amp: bool = True  # bf16 autocast on CUDA (ignored on CPU)
+    threads: int | None = None  # torch intra-op threads on CPU (None: torch's default)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def balanced_bce(logits: Tensor, labels: Tensor) -> Tensor:
+    """Mean BCE with each present class's mean weighted equally."""
+    loss = F.binary_cross_entropy_with_logits(logits, labels, reduction="none")
+    pos = labels > 0.5
+    parts = [loss[m].mean() for m in (pos, ~pos) if bool(m.any())]
+    return torch.stack(parts).mean()
+
+
+def average_precision(scores: np.ndarray, labels: np.ndarray) -> float:
+    """Area under the precision-recall curve (mean precision at each positive, ranked)."""
+    labels = labels.astype(bool)
+    if not labels.any():
+        return float("nan")
+    order = np.argsort(-scores, kind="stable")
+    hits = labels[order]
+    precision = np.cumsum(hits) / np.arange(1, len(hits) + 1)
+    return float(precision[hits].mean())
+
+
+def _lr_lambda(config: TrainConfig):
+    def f(step: int) -> float:
+        if step < config.warmup_steps:
+            return (step + 1) / config.warmup_steps
+        span = max(1, config.steps - config.warmup_steps)
+        t = min(1.0, (step - config.warmup_steps) / span)
+        lo = config.final_lr_fraction
+        return lo + (1.0 - lo) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+    return f
+
+
+class Trainer:
+    """One training run in ``out`` (created; resumed if it holds a checkpoint).
+
+    Args:
+        bundle: the data (clouds and grasps).
+        out: the run folder.
+        config: settings; when resuming, they must equal the checkpoint's.
+    """
+
+    def __init__(self, bundle: TrainingBundle, out: Path, config: TrainConfig = TrainConfig()) -> None:
+        self.config = config
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        self.device = torch.device(config.device)
+        train_scenes, val_scenes = split_scenes(bundle.num_scenes, config.val_fraction, config.seed)
+        self.train_examples = build_examples(bundle, train_scenes)
+        self.val_examples = build_examples(bundle, val_scenes)
+        if not self.train_examples:
+            raise ValueError("no training examples: the bundle has no labelled grasps in any inner ball")
+        self.data_info = {
+            "scenes": bundle.num_scenes,
+            "train_scenes": len(train_scenes),
+            "val_scenes": len(val_scenes),
+            "labels": len(bundle.label),
+            "positives": int(bundle.label.sum()),
+            "train_examples": len(self.train_examples),
+            "val_examples": len(self.val_examples),
+            "train_grasps": int(sum(len(e.labels) for e in self.train_examples)),
+        }
+        torch.manual_seed(config.seed)
+        self.model = GraspQualityNet(get_preset(config.preset)).to(self.device)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, _lr_lambda(config))
+        self.step = 0
+        self.elapsed_s = 0.0
+        self._stop = False
+        if (self.out / "checkpoint.pt").exists():
+            self._load_checkpoint()
+
+    # -- checkpoints ------------------------------------------------------------------
+    def _checkpoint_state(self) -> dict[str, Any]:
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "step": self.step,
+            "elapsed_s": self.elapsed_s,
+            "torch_rng": torch.get_rng_state(),
+            "config": json.dumps(self.config.to_dict(), sort_keys=True),
+        }
+
+    def save_checkpoint(self) -> None:
+        path = self.out / "checkpoint.pt"
+        tmp = path.with_suffix(".pt.tmp")
+        torch.save(self._checkpoint_state(), tmp)
+        os.replace(tmp, path)
+
+    def _load_checkpoint(self) -> None:
+        state = torch.load(self.out / "checkpoint.pt", map_location=self.device, weights_only=True)
+        saved = json.loads(state["config"])
+        mine = self.config.to_dict()
+        ignore = {"device", "threads", "checkpoint_minutes", "log_every", "amp"}
+        diff = {k for k in mine if k not in ignore and saved.get(k) != mine[k]}
+        if diff:
+            raise ValueError(f"{self.out} holds a run with different settings: {sorted(diff)}")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.step = int(state["step"])
+        self.elapsed_s = float(state["elapsed_s"])
+        torch.set_rng_state(state["torch_rng"].cpu())
+        log.info("resumed %s at step %d", self.out, self.step)
+
+    # -- one step ---------------------------------------------------------------------
+    def _examples_for_step(self, step: int) -> list[Example]:
+        n, b = len(self.train_examples), self.config.batch_size
+        out = []
+        for i in range(step * b, step * b + b):
+            epoch, pos = divmod(i, n)
+            order = np.random.default_rng([self.config.seed, epoch]).permutation(n)
+            ex = self.train_examples[int(order[pos])]
+            if self.config.augment:
+                angle = float(np.random.default_rng([self.config.seed, 1, i]).uniform(0.0, 2.0 * math.pi))
+                ex = rotate_about_z(ex, angle)
+            out.append(ex)
+        return out
+
+    def _forward(self, examples: list[Example]) -> tuple[list[Tensor], list[Tensor]]:
+        dev = self.device
+        points = torch.cat([e.points for e in examples]).to(dev)
+        normals = torch.cat([e.normals for e in examples]).to(dev)
+        sizes = [len(e.points) for e in examples]
+        batch = torch.repeat_interleave(torch.arange(len(examples), device=dev), torch.tensor(sizes, device=dev))
+        use_amp = self.config.amp and dev.type == "cuda"
+        with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=use_amp):
+            coeffs = self.model(points, normals, batch)
+        coeffs = coeffs.float()
+        logits, labels, start = [], [], 0
+        for e, size in zip(examples, sizes):
+            c = coeffs[start + e.rows.to(dev)]  # (G, K)
+            logits.append(orbit_logits(c, e.approaches.to(dev)[:, None, :]).squeeze(1))
+            labels.append(e.labels.to(dev))
+            start += size
+        return logits, labels
+
+    def train_step(self) -> dict[str, float]:
+        self.model.train()
+        examples = self._examples_for_step(self.step)
+        logits, labels = self._forward(examples)
+        loss = torch.stack([balanced_bce(lg, lb) for lg, lb in zip(logits, labels)]).mean()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.step += 1
+        with torch.no_grad():
+            lg, lb = torch.cat(logits), torch.cat(labels)
+            acc = ((lg > 0).float() == lb).float().mean()
+        return {"loss": loss.item(), "accuracy": acc.item(), "grad_norm": grad_norm.item()}
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        """Balanced loss, accuracy and average precision over the validation grasps."""
+        if not self.val_examples:
+            return {}
+        self.model.eval()
+        losses, scores, labels = [], [], []
+        for e in self.val_examples:
+            (lg,), (lb,) = self._forward([e])
+            losses.append(float(balanced_bce(lg, lb)))
+            scores.append(lg.cpu().numpy())
+            labels.append(lb.cpu().numpy())
+        s, y = np.concatenate(scores), np.concatenate(labels)
+        pos = y > 0.5
+        acc_pos = float(((s > 0) == pos)[pos].mean()) if pos.any() else float("nan")
+        acc_neg = float(((s > 0) == pos)[~pos].mean()) if (~pos).any() else float("nan")
+        return {
+            "val_loss": float(np.mean(losses)),
+            "val_accuracy": float(((s > 0) == pos).mean()),
+            "val_balanced_accuracy": float(np.nanmean([acc_pos, acc_neg])),
+            "val_ap": average_precision(s, y),
+            "val_positive_rate": float(pos.mean()),
+        }
+
+    # -- the loop ---------------------------------------------------------------------
+    def _request_stop(self, signum: int, frame: object) -> None:
+        log.warning("signal %d: checkpointing and stopping after this step", signum)
+        self._stop = True
+
+    def fit(self, *, progress: bool = True, max_steps: int | None = None) -> dict[str, Any]:
+        """Train until ``config.steps`` (or ``max_steps`` more steps); returns the final card."""
+        cfg = self.config
+        target = cfg.steps if max_steps is None else min(cfg.steps, self.step + max_steps)
+        log_path = self.out / "log.csv"
+        fields = ["step", "elapsed_s", "lr", "loss", "accuracy", "grad_norm",
+                  "val_loss", "val_accuracy", "val_balanced_accuracy", "val_ap", "val_positive_rate"]
+        new_log = not log_path.exists()
+        previous = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                previous[sig] = signal.signal(sig, self._request_stop)
+            except ValueError:  # not the main thread
+                pass
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=self.step, desc="train", unit="step", disable=not progress, dynamic_ncols=True)
+        last_ckpt = time.monotonic()
+        window: list[dict[str, float]] = []
+        try:
+            with log_path.open("a", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+                if new_log:
+                    writer.writeheader()
+                while self.step < target and not self._stop:
+                    t0 = time.perf_counter()
+                    metrics = self.train_step()
+                    self.elapsed_s += time.perf_counter() - t0
+                    window.append(metrics)
+                    bar.update(1)
+                    row: dict[str, Any] = {}
+                    if self.step % cfg.log_every == 0 or self.step == target:
+                        row = {k: float(np.mean([m[k] for m in window])) for k in window[0]}
+                        window.clear()
+                        bar.set_postfix(loss=f"{row['loss']:.3f}", acc=f"{row['accuracy']:.3f}")
+                    if self.step % cfg.val_every == 0 or self.step == cfg.steps:
+                        row.update(self.validate())
+                    if row:
+                        row.update(step=self.step, elapsed_s=round(self.elapsed_s, 3), lr=self.scheduler.get_last_lr()[0])
+                        writer.writerow(row)
+                        f.flush()
+                    if time.monotonic() - last_ckpt > 60.0 * cfg.checkpoint_minutes:
+                        self.save_checkpoint()
+                        last_ckpt = time.monotonic()
+        finally:
+            bar.close()
+            self.save_checkpoint()
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+        card = self.export()
+        plot_curves(log_path, self.out / "curves.png")
+        return card
+
+    def export(self) -> dict[str, Any]:
+        """Write ``model.safetensors`` and ``card.json`` for the current weights."""
+        val = self.validate()
+        card: dict[str, Any] = {
+            "name": f"orbitgrasp-{self.config.preset}",
+            "version": f"step-{self.step}",
+            "preset": self.config.preset,
+            "parameters": self.model.num_parameters(),
+            "config": config_to_dict(self.model.config),
+            "training": {**self.config.to_dict(), "steps_done": self.step, "wall_s": round(self.elapsed_s, 1),
+                         "hardware": _hardware(self.device)},
+            "data": self.data_info,
+            "validation": val,
+        }
+        meta = {"name": card["name"], "version": card["version"], "card": json.dumps(card, sort_keys=True)}
+        path = save_weights(self.model, self.out / "model.safetensors", metadata=meta)
+        card["sha256"] = sha256_file(path)
+        (self.out / "card.json").write_text(json.dumps(card, indent=2) + "\n")
+        return card
+
+
+def _hardware(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"cpu x{torch.get_num_threads()} threads ({os.cpu_count()} cores)"
+
+
+def plot_curves(log_csv: Path, png: Path) -> bool:
+    """Loss and accuracy against step (train and validation) as a PNG; False without matplotlib."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        log.warning("matplotlib is not installed: no %s", png)
+        return False
+    rows = list(csv.DictReader(log_csv.open()))
+
+    def series(key: str) -> tuple[list[float], list[float]]:
+        pts = [(float(r["step"]), float(r[key])) for r in rows if r.get(key) not in (None, "")]
+        return [p[0] for p in pts], [p[1] for p in pts]
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for ax, keys, title in (
+        (axes[0], ("loss", "val_loss"), "balanced BCE"),
+        (axes[1], ("accuracy", "val_balanced_accuracy"), "accuracy"),
+        (axes[2], ("val_ap",), "validation average precision"),
+    ):
+        for k in keys:
+            x, y = series(k)
+            if x:
+                ax.plot(x, y, label=k, marker="." if k.startswith("val") else None)
+        ax.set_title(title)
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return True
+
+
+def resume_config(out: Path, **overrides: Any) -> TrainConfig:
+    """The settings of the run in ``out`` (from its checkpoint), with ``overrides``."""
+    state = torch.load(Path(out) / "checkpoint.pt", map_location="cpu", weights_only=True)
+    return replace(TrainConfig(**json.loads(state["config"])), **overrides)

@@ -1,0 +1,108 @@
+"""Rebuild each shard scene's observed cloud from its spec, and pack a training bundle.
+
+A scene entry of :mod:`orbitgrasp.model.data.records` holds the settled object poses,
+the cameras, the renderer and the noise seed. Restoring the objects (no physics),
+rendering the same cameras and drawing the same noise reproduces the observation; the
+preprocessing of data generation then gives back the very cloud the contacts were
+sampled from. :func:`prepare_bundle` checks that: every labelled contact must be a point
+of the rebuilt cloud (to 1e-6 m), else the scene is reported and left out.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from orbitgrasp.model.cloud import Cloud, PreprocessConfig, preprocess
+from orbitgrasp.model.data import GraspRecords, read_shard
+from orbitgrasp.model.data.bundle import TrainingBundle
+
+from .bullet import World
+from .camera import Camera, Intrinsics, observe
+from .hand import Hand
+from .scene import Scene, SceneSpec
+
+__all__ = ["camera_from_dict", "prepare_bundle", "rebuild_cloud"]
+
+log = logging.getLogger(__name__)
+
+
+def camera_from_dict(d: dict[str, Any]) -> Camera:
+    w, h, fx, fy, cx, cy = d["intrinsics"]
+    return Camera(
+        Intrinsics(int(w), int(h), float(fx), float(fy), float(cx), float(cy)),
+        np.asarray(d["t_world_camera"], dtype=np.float64).reshape(4, 4),
+        near=float(d["near"]),
+        far=float(d["far"]),
+    )
+
+
+def rebuild_cloud(world: World, entry: dict[str, Any], *, objects_root: Path | None = None) -> Cloud:
+    """The preprocessed cloud of one scene entry, rebuilt in ``world`` (which is reset)."""
+    renderer = "egl" if world.egl else "tiny"
+    if entry.get("renderer", renderer) != renderer:
+        raise RuntimeError(f"scene {entry['id']} was rendered with {entry['renderer']}, this world uses {renderer}")
+    world.reset()
+    scene = Scene(world, objects_root)
+    scene.restore(SceneSpec.from_dict(entry["spec"]))
+    Hand(world)  # at home, as when the scene was observed
+    cameras = [camera_from_dict(c) for c in entry["cameras"]]
+    obs = observe(world, cameras, noise_std=entry["noise_std"], rng=np.random.default_rng(entry["noise_seed"]))
+    return preprocess(
+        obs.points,
+        camera_position=obs.point_camera_positions,
+        config=PreprocessConfig.benchmark(std_ratio=entry["std_ratio"]),
+    )
+
+
+def _bundle_of_shard(world: World, path: Path, objects_root: Path | None, source: str) -> tuple[TrainingBundle, int]:
+    shard = read_shard(path)
+    parts, skipped = [], 0
+    for local, entry in enumerate(shard.scenes):
+        recs: GraspRecords = shard.records.take(np.flatnonzero(shard.records.scene == local))
+        if len(recs) == 0:
+            continue
+        cloud = rebuild_cloud(world, entry, objects_root=objects_root)
+        dist, rows = cKDTree(cloud.points.astype(np.float64)).query(recs.point.astype(np.float64), k=1)
+        if dist.max() > 1e-6:
+            log.warning("%s scene %s: %d contacts are not in the rebuilt cloud (max %.2e m); skipped",
+                        path.name, entry["id"], int((dist > 1e-6).sum()), dist.max())
+            skipped += 1
+            continue
+        n = len(recs)
+        parts.append(
+            TrainingBundle(
+                points=cloud.points, normals=cloud.normals,
+                offsets=np.array([0, len(cloud.points)]),
+                grasp_scene=np.zeros(n, np.int32), grasp_row=rows.astype(np.int32),
+                grasp_object=recs.object, approach=recs.approach, label=recs.label,
+                scenes=[{"id": entry["id"], "kind": entry["kind"], "view": entry["view"], "source": source}],
+            )
+        )
+    return (TrainingBundle.concatenate(parts) if parts else None), skipped  # type: ignore[return-value]
+
+
+def prepare_bundle(
+    datasets: list[Path], out: Path, *, objects_root: Path | None = None, progress: bool = True
+) -> TrainingBundle:
+    """Rebuild every scene of the shards in ``datasets`` (dataset folders) into one bundle at ``out``."""
+    shards = [(d, p) for d in datasets for p in sorted(Path(d).glob("shard-*.npz"))]
+    if not shards:
+        raise FileNotFoundError(f"no shards in {', '.join(map(str, datasets))}")
+    from tqdm import tqdm
+
+    parts, skipped = [], 0
+    with World() as world:
+        for d, p in tqdm(shards, desc="rebuild clouds", unit="shard", disable=not progress):
+            b, s = _bundle_of_shard(world, p, objects_root, source=f"{Path(d).name}/{p.name}")
+            skipped += s
+            if b is not None:
+                parts.append(b)
+    bundle = TrainingBundle.concatenate(parts)
+    bundle.save(out)
+    log.info("bundle %s: %d scenes, %d grasps, %d scenes skipped", out, bundle.num_scenes, len(bundle.label), skipped)
+    return bundle

@@ -1,0 +1,131 @@
+"""Training: bundle round trip, examples, balanced loss, AP, learning, exact resume."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
+from orbitgrasp.model.cloud import PreprocessConfig, preprocess
+from orbitgrasp.model.data.bundle import TrainingBundle
+from orbitgrasp.model.orbit import orbit_directions
+from orbitgrasp.model.training import (
+    TrainConfig,
+    Trainer,
+    average_precision,
+    balanced_bce,
+    build_examples,
+    split_scenes,
+)
+from orbitgrasp.model.weights import load_weights
+
+
+def _bundle(num_scenes: int = 3, contacts: int = 12, orientations: int = 8) -> TrainingBundle:
+    """Synthetic depth scenes with a learnable rule: grasps approaching downwards succeed."""
+    parts = []
+    for s in range(num_scenes):
+        scene = synthetic_depth_scene(seed=s)
+        cloud = preprocess(scene.points, camera_position=scene.camera_position, config=PreprocessConfig.benchmark())
+        rng = np.random.default_rng(s)
+        high = np.flatnonzero(cloud.points[:, 2] > 0.07)
+        rows = rng.choice(high, size=contacts, replace=False)
+        n = torch.from_numpy(cloud.normals[rows]).double()
+        a = orbit_directions(n, orientations, generator=torch.Generator().manual_seed(s)).reshape(-1, 3).numpy()
+        g = len(a)
+        parts.append(
+            TrainingBundle(
+                points=cloud.points, normals=cloud.normals, offsets=np.array([0, len(cloud.points)]),
+                grasp_scene=np.zeros(g, np.int32), grasp_row=np.repeat(rows, orientations).astype(np.int32),
+                grasp_object=np.zeros(g, np.int16), approach=a, label=(a[:, 2] < -0.3).astype(np.uint8),
+                scenes=[{"id": s, "kind": "synthetic", "view": "single", "source": "test"}],
+            )
+        )
+    return TrainingBundle.concatenate(parts)
+
+
+@pytest.fixture(scope="module")
+def bundle() -> TrainingBundle:
+    return _bundle()
+
+
+def test_bundle_round_trip_and_validation(tmp_path: Path, bundle: TrainingBundle) -> None:
+    bundle.save(tmp_path / "b.npz")
+    back = TrainingBundle.load(tmp_path / "b.npz")
+    assert back.num_scenes == 3 and back.scenes[1]["id"] == 1
+    np.testing.assert_array_equal(back.points, bundle.points)
+    np.testing.assert_array_equal(back.grasp_row, bundle.grasp_row)
+    with pytest.raises(ValueError, match="grasp_row"):
+        replace(bundle, grasp_row=bundle.grasp_row + 10**6)
+
+
+def test_examples_are_object_centred_neighbourhoods(bundle: TrainingBundle) -> None:
+    train, val = split_scenes(bundle.num_scenes, 0.34, seed=0)
+    assert len(val) == 1 and set(train) | set(val) == {0, 1, 2} and not set(train) & set(val)
+    examples = build_examples(bundle, np.arange(bundle.num_scenes))
+    assert len(examples) == 3
+    for e in examples:
+        assert 600 <= len(e.points) <= 900
+        assert e.rows.max() < len(e.points) and len(e.rows) == len(e.labels) == len(e.approaches)
+        # Points are mean-centred; each grasp's contact normal is perpendicular to its approach.
+        assert e.points.mean(0).abs().max() < 1e-4
+        assert (e.normals[e.rows] * e.approaches).sum(1).abs().max() < 1e-4
+
+
+def test_balanced_bce_weighs_the_classes_equally() -> None:
+    logits = torch.tensor([2.0, -1.0, -1.0, -1.0])
+    labels = torch.tensor([1.0, 0.0, 0.0, 0.0])
+    bce = torch.nn.functional.binary_cross_entropy_with_logits
+    want = 0.5 * bce(logits[:1], labels[:1]) + 0.5 * bce(logits[1:], labels[1:])
+    assert balanced_bce(logits, labels) == pytest.approx(float(want))
+    assert balanced_bce(logits[1:], labels[1:]) == pytest.approx(float(bce(logits[1:], labels[1:])))
+
+
+def test_average_precision() -> None:
+    assert average_precision(np.array([0.9, 0.8, 0.1]), np.array([1, 1, 0])) == pytest.approx(1.0)
+    assert average_precision(np.array([0.9, 0.8, 0.1]), np.array([0, 1, 1])) == pytest.approx((1 / 2 + 2 / 3) / 2)
+
+
+CFG = TrainConfig(preset="tiny", steps=40, lr=3e-3, warmup_steps=2, val_fraction=0.34, val_every=10,
+                  log_every=5, checkpoint_minutes=60.0, threads=1)
+
+
+def _train_loss(trainer: Trainer) -> float:
+    trainer.model.eval()
+    with torch.no_grad():
+        return float(np.mean([float(balanced_bce(*(x[0] for x in trainer._forward([e]))))
+                              for e in trainer.train_examples]))
+
+
+def test_a_few_steps_lower_the_loss(tmp_path: Path, bundle: TrainingBundle) -> None:
+    trainer = Trainer(bundle, tmp_path, CFG)
+    before = _train_loss(trainer)
+    card = trainer.fit(progress=False)
+    after = _train_loss(trainer)
+    assert after < before - 0.1, (before, after)
+    assert {"val_loss", "val_accuracy", "val_ap"} <= set(card["validation"])
+    assert card["training"]["steps_done"] == 40
+    for name in ("log.csv", "curves.png", "model.safetensors", "card.json", "checkpoint.pt"):
+        assert (tmp_path / name).stat().st_size > 0
+    model, meta = load_weights(tmp_path / "model.safetensors")
+    assert meta["version"] == "step-40"
+    for a, b in zip(model.state_dict().values(), trainer.model.state_dict().values()):
+        assert torch.equal(a, b.cpu())
+
+
+def test_a_resumed_run_reaches_the_same_weights_as_an_unbroken_one(tmp_path: Path, bundle: TrainingBundle) -> None:
+    config = replace(CFG, steps=6, val_every=100)
+    unbroken = Trainer(bundle, tmp_path / "a", config)
+    unbroken.fit(progress=False)
+    first = Trainer(bundle, tmp_path / "b", config)
+    first.fit(progress=False, max_steps=3)  # stops and checkpoints at step 3
+    resumed = Trainer(bundle, tmp_path / "b", config)
+    assert resumed.step == 3
+    resumed.fit(progress=False)
+    for (k, a), b in zip(unbroken.model.state_dict().items(), resumed.model.state_dict().values()):
+        assert torch.equal(a, b), k
+    with pytest.raises(ValueError, match="different settings"):
+        Trainer(bundle, tmp_path / "b", replace(config, lr=1e-3))
