@@ -97,6 +97,7 @@ class TrainingBundle:
                 np.savez_compressed(f, scenes=blob, **{k: getattr(self, k) for k in _ARRAYS})
                 f.flush()
                 os.fsync(f.fileno())
+            os.chmod(tmp, 0o644)  # mkstemp creates 0600
             os.replace(tmp, path)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)

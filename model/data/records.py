@@ -132,6 +132,7 @@ def write_shard(path: str | Path, shard: Shard) -> None:
             np.savez_compressed(f, scenes=blob, **arrays)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; data files are for everyone to read
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
