@@ -65,6 +65,7 @@ class BenchmarkConfig:
     max_attempts_per_round: int = 20
     noise_std: float = 0.0005
     camera: str = "orbitgrasp"  # "orbitgrasp" or "edgegrasp" single-view distribution
+    gui: bool = False  # show the PyBullet GUI (one run at a time)
     execution: ExecutionConfig = field(default_factory=ExecutionConfig)
 
     def __post_init__(self) -> None:
@@ -204,7 +205,7 @@ def run_one(
     objects_root = Path(config.objects) if config.objects is not None else None
     rounds: list[RoundRecord] = []
     attempts: list[AttemptRecord] = []
-    with World() as world:
+    with World(gui=config.gui) as world:
         for rnd in range(config.rounds):
             t_round = time.perf_counter()
             world.reset()

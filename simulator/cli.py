@@ -31,6 +31,7 @@ def benchmark_parser() -> argparse.ArgumentParser:
                    help="single-view camera distribution")
     p.add_argument("--noise", type=float, default=0.0005, help="point noise std (m), default 0.0005")
     p.add_argument("--workers", type=int, default=1, help="parallel processes over runs")
+    p.add_argument("--gui", action="store_true", help="watch in the PyBullet GUI (needs a display)")
     p.add_argument("--out", type=Path, default=None, help="folder for summary.json, rounds.csv, grasps.csv")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -51,6 +52,7 @@ def benchmark_main(argv: Sequence[str] | None = None) -> int:
         hand=args.hand,
         noise_std=args.noise,
         camera=args.camera,
+        gui=args.gui,
     )
     summary = run_benchmark(config, args.planner, out=args.out, workers=args.workers, progress=not args.no_progress)
     print(
