@@ -10,6 +10,7 @@ of the rebuilt cloud (to 1e-6 m), else the scene is reported and left out.
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -41,14 +42,37 @@ def camera_from_dict(d: dict[str, Any]) -> Camera:
     )
 
 
-def rebuild_cloud(world: World, entry: dict[str, Any], *, objects_root: Path | None = None) -> Cloud:
-    """The preprocessed cloud of one scene entry, rebuilt in ``world`` (which is reset)."""
+def _relocate(spec: dict[str, Any], old_root: str | None, new_root: Path | None) -> dict[str, Any]:
+    """The spec with object files under ``old_root`` moved to ``new_root`` (another machine)."""
+    if old_root is None or new_root is None or Path(old_root) == Path(new_root):
+        return spec
+    placements = []
+    for p in spec["placements"]:
+        path = Path(p["urdf"])
+        if path.is_relative_to(old_root):
+            path = Path(new_root) / path.relative_to(old_root)
+        placements.append({**p, "urdf": str(path)})
+    return {**spec, "placements": placements}
+
+
+def rebuild_cloud(
+    world: World,
+    entry: dict[str, Any],
+    *,
+    objects_root: Path | None = None,
+    generated_with: str | None = None,
+) -> Cloud:
+    """The preprocessed cloud of one scene entry, rebuilt in ``world`` (which is reset).
+
+    ``generated_with`` is the object root the data was generated with (the dataset's
+    ``config.json``); object paths under it are looked up under ``objects_root`` instead.
+    """
     renderer = "egl" if world.egl else "tiny"
     if entry.get("renderer", renderer) != renderer:
         raise RuntimeError(f"scene {entry['id']} was rendered with {entry['renderer']}, this world uses {renderer}")
     world.reset()
     scene = Scene(world, objects_root)
-    scene.restore(SceneSpec.from_dict(entry["spec"]))
+    scene.restore(SceneSpec.from_dict(_relocate(entry["spec"], generated_with, objects_root)))
     Hand(world)  # at home, as when the scene was observed
     cameras = [camera_from_dict(c) for c in entry["cameras"]]
     obs = observe(world, cameras, noise_std=entry["noise_std"], rng=np.random.default_rng(entry["noise_seed"]))
@@ -59,14 +83,16 @@ def rebuild_cloud(world: World, entry: dict[str, Any], *, objects_root: Path | N
     )
 
 
-def _bundle_of_shard(world: World, path: Path, objects_root: Path | None, source: str) -> tuple[TrainingBundle, int]:
+def _bundle_of_shard(
+    world: World, path: Path, objects_root: Path | None, generated_with: str | None, source: str
+) -> tuple[TrainingBundle, int]:
     shard = read_shard(path)
     parts, skipped = [], 0
     for local, entry in enumerate(shard.scenes):
         recs: GraspRecords = shard.records.take(np.flatnonzero(shard.records.scene == local))
         if len(recs) == 0:
             continue
-        cloud = rebuild_cloud(world, entry, objects_root=objects_root)
+        cloud = rebuild_cloud(world, entry, objects_root=objects_root, generated_with=generated_with)
         dist, rows = cKDTree(cloud.points.astype(np.float64)).query(recs.point.astype(np.float64), k=1)
         if dist.max() > 1e-6:
             log.warning("%s scene %s: %d contacts are not in the rebuilt cloud (max %.2e m); skipped",
@@ -98,7 +124,9 @@ def prepare_bundle(
     parts, skipped = [], 0
     with World() as world:
         for d, p in tqdm(shards, desc="rebuild clouds", unit="shard", disable=not progress):
-            b, s = _bundle_of_shard(world, p, objects_root, source=f"{Path(d).name}/{p.name}")
+            config = Path(d) / "config.json"
+            generated_with = json.loads(config.read_text()).get("objects") if config.exists() else None
+            b, s = _bundle_of_shard(world, p, objects_root, generated_with, source=f"{Path(d).name}/{p.name}")
             skipped += s
             if b is not None:
                 parts.append(b)
