@@ -105,7 +105,7 @@ def _bundle_of_shard(
                 points=cloud.points, normals=cloud.normals,
                 offsets=np.array([0, len(cloud.points)]),
                 grasp_scene=np.zeros(n, np.int32), grasp_row=rows.astype(np.int32),
-                grasp_object=recs.object, approach=recs.approach, label=recs.label,
+                grasp_object=recs.object, approach=recs.approach, label=recs.label, reason=recs.reason,
                 scenes=[{"id": entry["id"], "kind": entry["kind"], "view": entry["view"], "source": source}],
             )
         )

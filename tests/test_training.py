@@ -41,6 +41,7 @@ def _bundle(num_scenes: int = 3, contacts: int = 12, orientations: int = 8) -> T
                 points=cloud.points, normals=cloud.normals, offsets=np.array([0, len(cloud.points)]),
                 grasp_scene=np.zeros(g, np.int32), grasp_row=np.repeat(rows, orientations).astype(np.int32),
                 grasp_object=np.zeros(g, np.int16), approach=a, label=(a[:, 2] < -0.3).astype(np.uint8),
+                reason=np.where(a[:, 2] < -0.3, 0, 3).astype(np.uint8),
                 scenes=[{"id": s, "kind": "synthetic", "view": "single", "source": "test"}],
             )
         )

@@ -13,6 +13,7 @@ training (on any machine, without PyBullet) reads one file:
 ``grasp_object``  ``int16``    ``(G,)`` target object (placement index)
 ``approach``      ``float32``  ``(G, 3)`` approach direction (hand z)
 ``label``         ``uint8``    ``(G,)`` 1 = lifted the target
+``reason``        ``uint8``    ``(G,)`` index into :data:`~.records.REASONS`
 ``scenes``        ``uint8``    UTF-8 JSON: per scene ``{"id", "kind", "view", "source"}``
 ================  ===========  ==========================================================
 
@@ -41,6 +42,7 @@ _ARRAYS = {
     "grasp_object": (np.int16, ()),
     "approach": (np.float32, (3,)),
     "label": (np.uint8, ()),
+    "reason": (np.uint8, ()),
 }
 
 
@@ -56,6 +58,7 @@ class TrainingBundle:
     grasp_object: np.ndarray
     approach: np.ndarray
     label: np.ndarray
+    reason: np.ndarray
     scenes: list[dict[str, Any]]
 
     def __post_init__(self) -> None:
@@ -68,7 +71,7 @@ class TrainingBundle:
         if self.offsets.shape != (s + 1,) or self.offsets[0] != 0 or self.offsets[-1] != len(self.points):
             raise ValueError("bundle.offsets must be (S + 1,) from 0 to the number of points")
         g = len(self.label)
-        for name in ("grasp_scene", "grasp_row", "grasp_object", "approach"):
+        for name in ("grasp_scene", "grasp_row", "grasp_object", "approach", "reason"):
             if len(getattr(self, name)) != g:
                 raise ValueError(f"bundle.{name} must have {g} rows")
         if g:
@@ -126,6 +129,6 @@ class TrainingBundle:
         return cls(
             points=cat("points"), normals=cat("normals"), offsets=np.concatenate(offsets),
             grasp_scene=np.concatenate(grasp_scene), grasp_row=cat("grasp_row"),
-            grasp_object=cat("grasp_object"), approach=cat("approach"), label=cat("label"),
+            grasp_object=cat("grasp_object"), approach=cat("approach"), label=cat("label"), reason=cat("reason"),
             scenes=[s for p in parts for s in p.scenes],
         )

@@ -34,6 +34,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--log-every", type=int, default=d.log_every)
     p.add_argument("--checkpoint-minutes", type=float, default=d.checkpoint_minutes)
     p.add_argument("--no-augment", action="store_true")
+    p.add_argument("--targets", choices=["feasible", "all"], default=d.targets,
+                   help="train on the grasps the detector can output (default) or on every label")
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--device", default="cuda" if _cuda() else "cpu")
     p.add_argument("--threads", type=int, default=None, help="CPU threads for torch")

@@ -22,10 +22,11 @@ import torch
 from torch import Tensor
 
 from orbitgrasp.model.cloud import NeighbourhoodConfig, build_neighbourhoods
+from orbitgrasp.model.data import REASONS
 from orbitgrasp.model.data.bundle import TrainingBundle
 from orbitgrasp.model.errors import OrbitGraspError
 
-__all__ = ["Example", "build_examples", "rotate_about_z", "split_scenes"]
+__all__ = ["Example", "build_examples", "feasible_mask", "rotate_about_z", "split_scenes"]
 
 
 @dataclass
@@ -60,18 +61,31 @@ def split_scenes(num_scenes: int, val_fraction: float, seed: int) -> tuple[np.nd
     return np.sort(order[n_val:]), np.sort(order[:n_val])
 
 
+def feasible_mask(bundle: TrainingBundle, min_angle_to_up_deg: float = 75.0) -> np.ndarray:
+    """``(G,)`` True for grasps the detector can output: not rejected by the table
+    back-off, and not approaching upwards (:func:`~orbitgrasp.model.orbit.upward_approach_mask`)."""
+    up_ok = bundle.approach[:, 2] < math.cos(math.radians(min_angle_to_up_deg))
+    return up_ok & (bundle.reason != REASONS.index("table"))
+
+
 def build_examples(
     bundle: TrainingBundle,
     scenes: np.ndarray,
     *,
     table_height: float = 0.05,
     config: NeighbourhoodConfig = NeighbourhoodConfig(),
+    grasps: np.ndarray | None = None,
 ) -> list[Example]:
-    """One example per (scene, object) with labels, in scene/object order."""
+    """One example per (scene, object) with labels, in scene/object order.
+
+    ``grasps``: optional ``(G,)`` bool mask of the bundle's grasps to use (e.g.
+    :func:`feasible_mask`); the others are left out of the targets.
+    """
     out: list[Example] = []
+    use = np.ones(len(bundle.label), bool) if grasps is None else np.asarray(grasps, bool)
     for s in scenes.tolist():
         pts, nrm = bundle.cloud(s)
-        sel = np.flatnonzero(bundle.grasp_scene == s)
+        sel = np.flatnonzero((bundle.grasp_scene == s) & use)
         for obj in np.unique(bundle.grasp_object[sel]).tolist():
             g = sel[bundle.grasp_object[sel] == obj]
             rows_scene = bundle.grasp_row[g].astype(np.int64)

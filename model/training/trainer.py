@@ -41,7 +41,7 @@ from orbitgrasp.model.network import GraspQualityNet
 from orbitgrasp.model.orbit import orbit_logits
 from orbitgrasp.model.weights import save_weights, sha256_file
 
-from .dataset import Example, build_examples, rotate_about_z, split_scenes
+from .dataset import Example, build_examples, feasible_mask, rotate_about_z, split_scenes
 
 __all__ = ["TrainConfig", "Trainer", "average_precision", "balanced_bce"]
 
@@ -65,6 +65,9 @@ class TrainConfig:
     log_every: int = 10
     checkpoint_minutes: float = 5.0
     augment: bool = True
+    # "feasible": only grasps the detector can output (not table-rejected, not upward);
+    # "all": every label, as the reference trains.
+    targets: str = "feasible"
     seed: int = 0
     device: str = "cpu"
     amp: bool = True  # bf16 autocast on CUDA (ignored on CPU)
@@ -121,9 +124,12 @@ class Trainer:
         if config.threads:
             torch.set_num_threads(config.threads)
         self.device = torch.device(config.device)
+        if config.targets not in ("feasible", "all"):
+            raise ValueError(f"targets must be 'feasible' or 'all', got {config.targets!r}")
+        use = feasible_mask(bundle) if config.targets == "feasible" else None
         train_scenes, val_scenes = split_scenes(bundle.num_scenes, config.val_fraction, config.seed)
-        self.train_examples = build_examples(bundle, train_scenes)
-        self.val_examples = build_examples(bundle, val_scenes)
+        self.train_examples = build_examples(bundle, train_scenes, grasps=use)
+        self.val_examples = build_examples(bundle, val_scenes, grasps=use)
         if not self.train_examples:
             raise ValueError("no training examples: the bundle has no labelled grasps in any inner ball")
         self.data_info = {
