@@ -45,6 +45,7 @@ def save_weights(
     tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     path = Path(path)
     save_file(tensors, str(path), metadata=meta)
+    path.chmod(0o644)  # safetensors writes 0600
     return path
 
 
