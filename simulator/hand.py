@@ -16,14 +16,13 @@ tunnelling through them.
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from orbitgrasp.model.grasp import PANDA, GripperSpec
 
+from ._cache import cache_root, write_text_once
 from .bullet import World, invert, pose, translation
 
 __all__ = ["HAND_HOME", "Hand", "builtin_hand_urdf"]
@@ -75,23 +74,10 @@ _BUILTIN_URDF = """<?xml version="1.0" ?>
 """
 
 
-def _cache_dir() -> Path:
-    root = os.environ.get("ORBITGRASP_CACHE")
-    return Path(root) if root else Path.home() / ".cache" / "orbitgrasp"
-
-
 def builtin_hand_urdf(cache_dir: Path | None = None) -> Path:
     """Write (once, atomically) and return the built-in hand's URDF."""
     digest = hashlib.sha256(_BUILTIN_URDF.encode()).hexdigest()[:12]
-    folder = (cache_dir or _cache_dir()) / "hand"
-    path = folder / f"panda_hand_builtin-{digest}.urdf"
-    if not path.exists():
-        folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=folder, suffix=".urdf.tmp")
-        with os.fdopen(fd, "w") as f:
-            f.write(_BUILTIN_URDF)
-        os.replace(tmp, path)
-    return path
+    return write_text_once(cache_root(cache_dir) / "hand" / f"panda_hand_builtin-{digest}.urdf", _BUILTIN_URDF)
 
 
 class Hand:

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._cache import cache_root, write_text_once
+
 __all__ = [
     "DEFAULT_COUNTS",
     "GLOBAL_SCALES",
@@ -140,7 +142,7 @@ class ObjectSet:
         if n < 1:
             raise ValueError(f"count must be positive, got {n}")
         name = f"builtin-{scene}-{split}-{int(seed)}-{n}"
-        folder = _cache_root(cache_dir) / "objects" / name
+        folder = cache_root(cache_dir) / "objects" / name
         manifest = {
             "version": _GENERATOR_VERSION,
             "scene": scene,
@@ -250,16 +252,7 @@ _TRAY_URDF = _tray_urdf()
 
 
 def _write_setup(cache_dir: str | Path | None, name: str, text: str) -> Path:
-    folder = _cache_root(cache_dir) / "objects" / "setup-builtin"
-    path = folder / name
-    if path.is_file() and path.read_text() == text:
-        return path
-    folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-    return path
+    return write_text_once(cache_root(cache_dir) / "objects" / "setup-builtin" / name, text)
 
 
 # -- procedural objects ---------------------------------------------------------------
@@ -270,13 +263,6 @@ def _check(scene: str, split: str) -> None:
         raise ValueError(f"scene must be one of {SCENES}, got {scene!r}")
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-
-
-def _cache_root(cache_dir: str | Path | None) -> Path:
-    if cache_dir is not None:
-        return Path(cache_dir)
-    root = os.environ.get("ORBITGRASP_CACHE")
-    return Path(root) if root else Path.home() / ".cache" / "orbitgrasp"
 
 
 def _read_manifest(folder: Path) -> dict | None:

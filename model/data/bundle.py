@@ -23,13 +23,13 @@ Read with ``allow_pickle=False``; written atomically.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from .records import json_blob, savez_atomic
 
 __all__ = ["TrainingBundle"]
 
@@ -91,20 +91,8 @@ class TrainingBundle:
         return self.points[a:b], self.normals[a:b]
 
     def save(self, path: str | Path) -> None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        blob = np.frombuffer(json.dumps(self.scenes, separators=(",", ":")).encode(), dtype=np.uint8)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez_compressed(f, scenes=blob, **{k: getattr(self, k) for k in _ARRAYS})
-                f.flush()
-                os.fsync(f.fileno())
-            os.chmod(tmp, 0o644)  # mkstemp creates 0600
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        """Write atomically (see :func:`~.records.savez_atomic`)."""
+        savez_atomic(Path(path), scenes=json_blob(self.scenes), **{k: getattr(self, k) for k in _ARRAYS})
 
     @classmethod
     def load(cls, path: str | Path) -> TrainingBundle:

@@ -121,15 +121,25 @@ def write_shard(path: str | Path, shard: Shard) -> None:
     A crash leaves either the old file (or none) or the complete new one.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     if len(shard.records) and int(shard.records.scene.max()) >= len(shard.scenes):
         raise ValueError("records.scene indexes past the shard's scene list")
-    blob = np.frombuffer(json.dumps(shard.scenes, separators=(",", ":")).encode(), dtype=np.uint8)
     arrays = {k: getattr(shard.records, k) for k in _FIELDS}
+    savez_atomic(path, scenes=json_blob(shard.scenes), **arrays)
+
+
+def json_blob(value: Any) -> np.ndarray:
+    """A JSON value as a ``uint8`` array (how shards and bundles store their metadata)."""
+    return np.frombuffer(json.dumps(value, separators=(",", ":")).encode(), dtype=np.uint8)
+
+
+def savez_atomic(path: Path, **arrays: np.ndarray) -> None:
+    """``np.savez_compressed`` to a temporary file in the same folder, fsynced, then renamed:
+    a crash leaves either the old file (or none) or the complete new one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, scenes=blob, **arrays)
+            np.savez_compressed(f, **arrays)
             f.flush()
             os.fsync(f.fileno())
         os.chmod(tmp, 0o644)  # mkstemp creates 0600; data files are for everyone to read
