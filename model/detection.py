@@ -1,8 +1,15 @@
 """The one detection pipeline: cloud in, ranked grasps out.
 
-``preprocess -> neighbourhoods -> network -> orbit -> filters -> select``. Each stage is a
-function with named thresholds; :class:`Detector` owns a network and runs the chain. The
-service, the benchmark's model planner and the CLI all call :meth:`Detector.detect`.
+``preprocess -> table -> neighbourhoods -> network -> orbit -> filters -> select``. Each
+stage is a function with named thresholds; :class:`Detector` owns a network and runs the
+chain. The service, the benchmark's model planner and the CLI all call it.
+
+The chain has three steps so that a server can merge the network inputs of concurrent
+requests into one forward pass: :meth:`Detector.prepare` (preprocess, table, target,
+neighbourhoods: per cloud), :meth:`Detector.predict` (the network over the
+neighbourhoods of one or several clouds, :func:`predict_coefficients_batch`) and
+:meth:`Detector.finish` (orbit, filters, selection: per cloud). :meth:`Detector.detect`
+is the three in a row for one cloud; the service's batcher calls the same three.
 
 Frames: input points are z-up (world or robot base), metres. Grasp poses are
 ``T_world_grasp`` in the hand frame of :mod:`orbitgrasp.model.grasp`.
@@ -12,6 +19,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -19,13 +27,17 @@ import torch
 from torch import Tensor
 
 from .cloud import (
+    Cloud,
     NeighbourhoodConfig,
     Neighbourhoods,
     PreprocessConfig,
     PreprocessStats,
+    Workspace,
     build_neighbourhoods,
     preprocess,
 )
+from .collision import CollisionConfig, hand_collision_counts
+from .errors import InvalidInputError
 from .grasp import PANDA, GripperSpec
 from .orbit import (
     hand_rotations,
@@ -36,6 +48,8 @@ from .orbit import (
     upward_approach_mask,
 )
 from .so3 import matrix_to_quaternion
+from .table import TableEstimate, TableFitConfig, resolve_table
+from .target import Target, target_center, target_mask
 
 __all__ = [
     "Candidates",
@@ -43,11 +57,19 @@ __all__ = [
     "DetectionConfig",
     "Detector",
     "Grasps",
+    "Prepared",
+    "cloud_collision_filter",
     "orbit_candidates",
     "predict_coefficients",
+    "predict_coefficients_batch",
+    "restrict_to_target",
     "rotation_nms",
     "select_grasps",
 ]
+
+
+#: Least distance (metres) at which target indices are matched to the preprocessed cloud.
+TARGET_MATCH_MIN = 0.001
 
 
 @dataclass(frozen=True)
@@ -62,8 +84,16 @@ class DetectionConfig:
             dropped (the reference's "more than 15 degrees upwards").
         max_approach_angle_deg: if set, approaches more than this from straight down
             (``-z``) are dropped too.
-        table_height: z of the table plane (metres); finger boxes are kept above it by
-            backing off (:func:`orbitgrasp.model.orbit.table_backoff`). ``None``: no check.
+        table_height: z of the table plane (metres); neighbourhood centres are drawn
+            above it and, with ``table_filter``, finger boxes are kept above it by
+            backing off (:func:`orbitgrasp.model.orbit.table_backoff`). ``None``: fitted
+            when ``table_fit`` is set, else the lowest point of the cloud (then no
+            table filter: the lowest point is no table).
+        table_filter: apply the table back-off where the table is known (given or fitted).
+        table_fit: thresholds of :func:`orbitgrasp.model.table.fit_table`, used when
+            ``table_height`` is ``None``; ``None``: no fitting.
+        collision: thresholds of the hand-versus-cloud check
+            (:func:`cloud_collision_filter`); ``None``: no check.
         nms_translation: grasps closer than this (metres) ...
         nms_rotation_deg: ... and with orientations closer than this (degrees, up to the
             hand's half-turn symmetry about the approach) as a better one are suppressed;
@@ -82,6 +112,9 @@ class DetectionConfig:
     nms_rotation_deg: float = 30.0
     rank_by: str = "quality"
     gripper: GripperSpec = PANDA
+    table_filter: bool = True
+    table_fit: TableFitConfig | None = None
+    collision: CollisionConfig | None = None
 
     def __post_init__(self) -> None:
         if self.orbit_samples < 1:
@@ -92,6 +125,10 @@ class DetectionConfig:
             raise ValueError(f"top_k must be >= 1, got {self.top_k}")
         if self.rank_by not in ("quality", "height"):
             raise ValueError(f"rank_by must be 'quality' or 'height', got {self.rank_by!r}")
+        if self.max_approach_angle_deg is not None and not 0.0 < self.max_approach_angle_deg <= 180.0:
+            raise ValueError(f"max_approach_angle_deg must lie in (0, 180], got {self.max_approach_angle_deg}")
+        if self.nms_translation < 0 or not 0.0 <= self.nms_rotation_deg <= 180.0:
+            raise ValueError("nms_translation must be >= 0 and nms_rotation_deg in [0, 180]")
 
 
 @dataclass
@@ -149,6 +186,9 @@ class Detection:
             (NaN where no prediction, 0 where every orientation was filtered out).
         stats: counts of the preprocessing stages.
         timing: seconds per stage (``preprocess``, ``inference``, ``postprocess``).
+        table: the table plane used (given, fitted or the lowest point).
+        target: ``(M,)`` bool, the target's points, or ``None`` without a target.
+        collisions: candidate orientations dropped by the cloud collision check.
     """
 
     grasps: Grasps
@@ -158,18 +198,71 @@ class Detection:
     point_quality: np.ndarray
     stats: PreprocessStats
     timing: dict[str, float] = field(default_factory=dict)
+    table: TableEstimate | None = None
+    target: np.ndarray | None = None
+    collisions: int = 0
+
+
+@dataclass
+class Prepared:
+    """One cloud made ready for the network (:meth:`Detector.prepare`).
+
+    Attributes:
+        cloud: the preprocessed cloud.
+        hoods: its neighbourhoods, the network's input.
+        table: the table plane used for the centres and (if known) the table filter.
+        target: ``(M,)`` bool target points, or ``None``.
+        seconds: time the preparation took.
+    """
+
+    cloud: Cloud
+    hoods: Neighbourhoods
+    table: TableEstimate
+    target: np.ndarray | None
+    seconds: float
+
+    @property
+    def num_neighbourhoods(self) -> int:
+        return int(self.hoods.offsets.shape[0] - 1)
 
 
 @torch.no_grad()
 def predict_coefficients(network: torch.nn.Module, hoods: Neighbourhoods, device: torch.device | str = "cpu") -> Tensor:
     """One forward pass over all neighbourhoods: ``(P, K)`` coefficients, float32, on CPU."""
+    return predict_coefficients_batch(network, [hoods], device)[0]
+
+
+@torch.no_grad()
+def predict_coefficients_batch(
+    network: torch.nn.Module, hoods: Sequence[Neighbourhoods], device: torch.device | str = "cpu"
+) -> list[Tensor]:
+    """One forward pass over the neighbourhoods of several clouds.
+
+    The neighbourhoods are concatenated into one ragged batch (segment ids offset per
+    cloud) and the output is split back: ``[(P_i, K)]`` float32 on CPU, one per cloud.
+    The network treats every neighbourhood on its own, so each cloud's coefficients equal
+    those of a pass over that cloud alone up to float rounding (measured: 2e-9).
+    """
+    if not hoods:
+        return []
+    sizes = [int(h.points.shape[0]) for h in hoods]
+    if len(hoods) == 1:
+        points, normals, batch = hoods[0].points, hoods[0].normals, hoods[0].batch
+    else:
+        shifts, total = [], 0
+        for h in hoods:
+            shifts.append(total)
+            total += int(h.offsets.shape[0] - 1)
+        points = torch.cat([h.points for h in hoods])
+        normals = torch.cat([h.normals for h in hoods])
+        batch = torch.cat([h.batch + s for h, s in zip(hoods, shifts)])
     was_training = network.training
     network.eval()
     try:
-        out = network(hoods.points.to(device), hoods.normals.to(device), hoods.batch.to(device))
+        out = network(points.to(device), normals.to(device), batch.to(device))
     finally:
         network.train(was_training)
-    return out.float().cpu()
+    return list(out.float().cpu().split(sizes))
 
 
 @dataclass
@@ -223,6 +316,50 @@ def orbit_candidates(
         valid=valid,
         coefficients=coeffs,
     )
+
+
+def restrict_to_target(cand: Candidates, target: np.ndarray) -> Candidates:
+    """Keep only the candidates whose contact is a target point (``target`` ``(M,)`` bool)."""
+    on_target = torch.from_numpy(np.asarray(target, dtype=bool))[cand.scene_index]
+    return replace(cand, valid=cand.valid & on_target[:, None])
+
+
+def cloud_collision_filter(
+    cand: Candidates,
+    obstacles: np.ndarray,
+    config: DetectionConfig,
+    *,
+    table_height: float | None,
+) -> tuple[Candidates, int]:
+    """Drop candidate orientations whose hand meets the observed cloud.
+
+    The ``config.collision.max_checks`` most probable valid orientations at or above
+    ``config.min_quality`` are checked with
+    :func:`orbitgrasp.model.collision.hand_collision_counts` (so a point whose best
+    orientation collides can still offer its next best); every other orientation is
+    dropped, unchecked. Returns the candidates and how many checked ones collided.
+    """
+    collision = config.collision
+    if collision is None:
+        return cand, 0
+    prob = torch.sigmoid(cand.logits).masked_fill(~cand.valid, -1.0)
+    flat = prob.flatten()
+    eligible = torch.nonzero(flat >= max(config.min_quality, 1e-12)).squeeze(-1)
+    eligible = eligible[torch.argsort(flat[eligible], descending=True, stable=True)][: collision.max_checks]
+    a = cand.logits.shape[1]
+    rows, cols = eligible // a, eligible % a
+    counts = hand_collision_counts(
+        cand.positions[rows, cols].double().numpy(),
+        cand.rotations[rows, cols].double().numpy(),
+        obstacles,
+        gripper=config.gripper,
+        config=collision,
+        table_height=table_height,
+    )
+    free = torch.from_numpy(counts <= collision.max_points)
+    valid = torch.zeros_like(cand.valid).flatten()
+    valid[eligible[free]] = True
+    return replace(cand, valid=valid.view_as(cand.valid)), int((~free).sum())
 
 
 def rotation_nms(positions: Tensor, rotations: Tensor, translation: float, rotation_deg: float) -> Tensor:
@@ -306,6 +443,94 @@ class Detector:
         self.neighbourhood_config = neighbourhood_config
         self.device = torch.device(device)
 
+    # ------------------------------------------------------------------ stages
+    def prepare(
+        self,
+        points: np.ndarray,
+        *,
+        normals: np.ndarray | None = None,
+        camera_position: np.ndarray | None = None,
+        config: DetectionConfig = DetectionConfig(),
+        num_centers: int | None = None,
+        centers: np.ndarray | None = None,
+        workspace: Workspace | None = None,
+        target: Target | None = None,
+    ) -> Prepared:
+        """Preprocess, table, target and neighbourhoods of one cloud ``(N, 3)`` (z-up, metres).
+
+        ``workspace`` replaces the detector's crop for this cloud (``None``: keep it).
+        With a ``target``, one neighbourhood is centred on it (``num_centers`` and
+        ``centers`` must then be left out).
+        """
+        t0 = time.perf_counter()
+        pre = self.preprocess_config if workspace is None else replace(self.preprocess_config, workspace=workspace)
+        cloud = preprocess(points, normals=normals, camera_position=camera_position, config=pre)
+        table = resolve_table(cloud.points, cloud.normals, given=config.table_height, fit=config.table_fit)
+        hood_config = self.neighbourhood_config
+        if num_centers is not None:
+            hood_config = replace(hood_config, num_centers=num_centers)
+        mask = None
+        if target is not None:
+            if centers is not None:
+                raise InvalidInputError("give either a target or centers, not both", field="target")
+            voxel = pre.voxel_size or 0.0
+            match = max(voxel * math.sqrt(3.0), TARGET_MATCH_MIN)
+            mask = target_mask(cloud.points, target, np.asarray(points, dtype=np.float32), match_distance=match)
+            centers = target_center(cloud.points, mask)
+        hoods = build_neighbourhoods(
+            cloud.points, cloud.normals, table_height=table.height, config=hood_config, centers=centers
+        )
+        return Prepared(cloud=cloud, hoods=hoods, table=table, target=mask, seconds=time.perf_counter() - t0)
+
+    def predict(self, hoods: Sequence[Neighbourhoods]) -> list[Tensor]:
+        """The network over the neighbourhoods of one or several clouds (one forward pass)."""
+        return predict_coefficients_batch(self.network, hoods, self.device)
+
+    def finish(
+        self,
+        prepared: Prepared,
+        coefficients: Tensor,
+        config: DetectionConfig = DetectionConfig(),
+        *,
+        return_coefficients: bool = False,
+        inference_seconds: float = 0.0,
+    ) -> Detection:
+        """Orbit, filters (table, target, collision) and selection for one prepared cloud."""
+        t0 = time.perf_counter()
+        cloud, hoods, table = prepared.cloud, prepared.hoods, prepared.table
+        filter_height = table.height if (config.table_filter and table.known) else None
+        config = replace(config, table_height=filter_height)
+        cand = orbit_candidates(hoods, coefficients, config)
+        if prepared.target is not None:
+            cand = restrict_to_target(cand, prepared.target)
+        cand, collisions = cloud_collision_filter(
+            cand, cloud.points, config, table_height=table.height if table.known else None
+        )
+        grasps, best_prob = select_grasps(cand, config)
+        m = cloud.points.shape[0]
+        point_quality = np.full(m, np.nan)
+        np.fmax.at(point_quality, cand.scene_index.numpy(), best_prob.double().numpy())
+        coeffs = None
+        if return_coefficients:
+            coeffs = np.full((m, coefficients.shape[1]), np.nan, dtype=np.float32)
+            coeffs[cand.scene_index.numpy()] = cand.coefficients.numpy()
+        return Detection(
+            grasps=grasps,
+            points=cloud.points,
+            normals=cloud.normals,
+            coefficients=coeffs,
+            point_quality=point_quality,
+            stats=cloud.stats,
+            timing={
+                "preprocess": prepared.seconds,
+                "inference": inference_seconds,
+                "postprocess": time.perf_counter() - t0,
+            },
+            table=table,
+            target=prepared.target,
+            collisions=collisions,
+        )
+
     def detect(
         self,
         points: np.ndarray,
@@ -316,34 +541,23 @@ class Detector:
         num_centers: int | None = None,
         centers: np.ndarray | None = None,
         return_coefficients: bool = False,
+        workspace: Workspace | None = None,
+        target: Target | None = None,
     ) -> Detection:
-        """Run the whole chain on one cloud ``(N, 3)`` (z-up, metres)."""
+        """Run the whole chain on one cloud ``(N, 3)`` (z-up, metres): prepare, predict, finish."""
+        prepared = self.prepare(
+            points,
+            normals=normals,
+            camera_position=camera_position,
+            config=config,
+            num_centers=num_centers,
+            centers=centers,
+            workspace=workspace,
+            target=target,
+        )
         t0 = time.perf_counter()
-        cloud = preprocess(points, normals=normals, camera_position=camera_position, config=self.preprocess_config)
-        hood_config = self.neighbourhood_config
-        if num_centers is not None:
-            hood_config = replace(hood_config, num_centers=num_centers)
-        table = config.table_height if config.table_height is not None else float(cloud.points[:, 2].min())
-        hoods = build_neighbourhoods(cloud.points, cloud.normals, table_height=table, config=hood_config, centers=centers)
-        t1 = time.perf_counter()
-        coefficients = predict_coefficients(self.network, hoods, self.device)
-        t2 = time.perf_counter()
-        cand = orbit_candidates(hoods, coefficients, config)
-        grasps, best_prob = select_grasps(cand, config)
-        m = cloud.points.shape[0]
-        point_quality = np.full(m, np.nan)
-        np.fmax.at(point_quality, cand.scene_index.numpy(), best_prob.double().numpy())
-        coeffs = None
-        if return_coefficients:
-            coeffs = np.full((m, coefficients.shape[1]), np.nan, dtype=np.float32)
-            coeffs[cand.scene_index.numpy()] = cand.coefficients.numpy()
-        t3 = time.perf_counter()
-        return Detection(
-            grasps=grasps,
-            points=cloud.points,
-            normals=cloud.normals,
-            coefficients=coeffs,
-            point_quality=point_quality,
-            stats=cloud.stats,
-            timing={"preprocess": t1 - t0, "inference": t2 - t1, "postprocess": t3 - t2},
+        (coefficients,) = self.predict([prepared.hoods])
+        seconds = time.perf_counter() - t0
+        return self.finish(
+            prepared, coefficients, config, return_coefficients=return_coefficients, inference_seconds=seconds
         )

@@ -71,6 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--model", dest="model_path", type=Path, default=None,
                        help="weights (.safetensors); default: the bundled model")
     serve.add_argument("--device", choices=["cpu", "cuda"], default=None)
+    serve.add_argument("--grpc-port", dest="grpc_port", type=int, default=None,
+                       help="also serve gRPC on this port (default: off)")
     serve.set_defaults(run=_serve)
 
     sub.add_parser("bench", help="time the network's presets (orbitgrasp bench --help for options)")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import uvicorn
 
+from .logs import configure_logging
 from .main import create_app
 from .settings import Settings
 
@@ -11,11 +12,15 @@ __all__ = ["serve"]
 
 
 def serve(settings: Settings) -> None:
-    """Serve until interrupted; uvicorn finishes in-flight requests on SIGINT/SIGTERM."""
+    """Serve until SIGINT/SIGTERM; then stop accepting, let in-flight requests finish
+    (at most ``graceful_shutdown_s``), and close the predictor (and the gRPC server)."""
+    configure_logging(settings.log_level, settings.log_format)
     uvicorn.run(
         create_app(settings),
         host=settings.host,
         port=settings.port,
         log_level=settings.log_level,
-        timeout_graceful_shutdown=30,
+        log_config=None,
+        access_log=False,
+        timeout_graceful_shutdown=int(max(1, round(settings.graceful_shutdown_s))),
     )

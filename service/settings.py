@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
+from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 __all__ = ["Settings"]
@@ -13,15 +14,44 @@ __all__ = ["Settings"]
 class Settings(BaseSettings):
     """Everything the service reads at start-up.
 
-    Each field can be set by ``ORBITGRASP_<NAME>`` (e.g. ``ORBITGRASP_PORT=9000``);
-    ``orbitgrasp serve`` options override the environment.
+    Each field can be set by ``ORBITGRASP_<NAME>`` (e.g. ``ORBITGRASP_PORT=9000``,
+    ``ORBITGRASP_CORS_ORIGINS='["https://lab.example"]'``); ``orbitgrasp serve`` options
+    override the environment.
     """
 
     model_config = SettingsConfigDict(env_prefix="ORBITGRASP_", extra="forbid")
 
-    host: str = "127.0.0.1"
-    port: int = 8000
-    model_path: Path | None = None  # None: the bundled default model
+    # --- where and what
+    host: str = Field("127.0.0.1", description="bind address; 127.0.0.1 unless in a container")
+    port: int = Field(8000, ge=0, le=65535)
+    grpc_port: int | None = Field(None, ge=0, le=65535, description="also serve gRPC on host:grpc_port")
+    model_path: Path | None = Field(None, description="weights (.safetensors); None: the bundled model")
     device: Literal["cpu", "cuda"] = "cpu"
+    torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads (None: torch's default)")
+    warm_up: bool = Field(True, description="one detection on a synthetic scene before /readyz says ready")
+
+    # --- logs
     log_level: Literal["debug", "info", "warning", "error"] = "info"
-    warm_up: bool = True  # one detection on a synthetic scene before /readyz says ready
+    log_format: Literal["json", "text"] = Field("json", description="json: one object per line")
+
+    # --- security
+    token: SecretStr | None = Field(None, description="if set, every API route needs 'Authorization: Bearer <token>'")
+    cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins; empty: CORS off")
+
+    # --- limits
+    max_body_bytes: int = Field(32 * 1024 * 1024, ge=1024, description="larger request bodies get 413")
+    max_points: int = Field(300_000, ge=1, description="clouds with more points get 422")
+    body_timeout_s: float = Field(30.0, gt=0, description="a body not received within this gets 408")
+
+    # --- predictor and batcher
+    batch_max_size: int = Field(8, ge=1, description="at most this many requests per network forward")
+    batch_max_neighbourhoods: int = Field(32, ge=1, description="and at most this many neighbourhoods (bounds memory)")
+    batch_max_delay_ms: float = Field(
+        10.0, ge=0, description="a batch waits at most this long for requests still being preprocessed"
+    )
+    queue_size: int = Field(32, ge=1, description="requests admitted at once (queued or running); more get 503")
+    retry_after_s: int = Field(1, ge=1, description="Retry-After of a 503 when the queue is full")
+    prepare_workers: int = Field(2, ge=1, description="threads for preprocessing and post-processing")
+
+    # --- shutdown
+    graceful_shutdown_s: float = Field(30.0, gt=0, description="time in-flight requests get to finish on SIGTERM")

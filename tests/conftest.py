@@ -6,6 +6,7 @@ import os
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -24,20 +25,26 @@ def free_port() -> int:
 
 
 def start_server(*args: str, env: dict[str, str] | None = None, timeout: float = 60.0):
-    """``orbitgrasp serve`` in a subprocess on a free loopback port; waits for /readyz."""
+    """``orbitgrasp serve`` in a subprocess on a free loopback port; waits for /readyz.
+
+    The server's output goes to a temporary file (a pipe nobody reads would block a
+    server that logs every request); :func:`server_log` reads it.
+    """
     port = free_port()
+    log = tempfile.TemporaryFile(mode="w+")
     proc = subprocess.Popen(
         [sys.executable, "-m", "orbitgrasp", "serve", "--host", "127.0.0.1", "--port", str(port), *args],
         env={**os.environ, **(env or {})},
-        stdout=subprocess.PIPE,
+        stdout=log,
         stderr=subprocess.STDOUT,
         text=True,
     )
+    proc.log_file = log
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise RuntimeError(f"server exited early:\n{proc.stdout.read()}")
+            raise RuntimeError(f"server exited early:\n{server_log(proc)}")
         try:
             if httpx.get(f"{url}/readyz", timeout=1.0).status_code == 200:
                 return proc, url
@@ -45,7 +52,15 @@ def start_server(*args: str, env: dict[str, str] | None = None, timeout: float =
             pass
         time.sleep(0.2)
     proc.kill()
-    raise RuntimeError(f"server not ready within {timeout} s")
+    raise RuntimeError(f"server not ready within {timeout} s:\n{server_log(proc)}")
+
+
+def server_log(proc: subprocess.Popen) -> str:
+    """Everything a server from :func:`start_server` has written so far."""
+    log = proc.log_file
+    log.flush()
+    log.seek(0)
+    return log.read()
 
 
 @pytest.fixture(scope="session")

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from orbitgrasp.service.main import create_app
 from orbitgrasp_client import APIConnectionError, APIStatusError, OrbitGraspClient
 
@@ -45,3 +47,13 @@ def test_openapi_json_matches_the_app():
         "openapi.json is stale: regenerate with "
         "`.venv/bin/python -m orbitgrasp.service.openapi > openapi.json`"
     )
+
+
+def test_grpc_stubs_match_the_proto():
+    pytest.importorskip("grpc_tools")
+    from orbitgrasp.service.grpc_codegen import STUBS, generate
+
+    for name, text in generate().items():
+        assert (STUBS / name).read_text() == text, (
+            f"service/_proto/{name} is stale: regenerate with `.venv/bin/python -m orbitgrasp.service.grpc_codegen`"
+        )

@@ -1,8 +1,10 @@
-"""POST /v1/grasps against a real uvicorn server on 127.0.0.1 serving the default model."""
+"""POST /v1/grasps with JSON against a real uvicorn server on 127.0.0.1 serving the default model."""
 
 from __future__ import annotations
 
+import base64
 import json
+import math
 
 import httpx
 import numpy as np
@@ -18,11 +20,17 @@ def cloud():
     return scene.points[keep], scene.camera_position
 
 
+def post(url: str, body, **kwargs) -> httpx.Response:
+    # json.dumps writes NaN as the bare token NaN, as some clients do.
+    return httpx.post(f"{url}/v1/grasps", content=json.dumps(body), timeout=120,
+                      headers={"content-type": "application/json", **kwargs.pop("headers", {})}, **kwargs)
+
+
 def test_grasps_for_a_scene_cloud(server_url, cloud):
     points, camera = cloud
     body = {"points": points.tolist(), "camera_position": camera.tolist(), "num_centers": 4,
             "min_quality": 0.0, "top_k": 5, "table_height": 0.05, "return_point_quality": True}
-    r = httpx.post(f"{server_url}/v1/grasps", json=body, timeout=120)
+    r = post(server_url, body, headers={"x-request-id": "scene-1"})
     assert r.status_code == 200, r.text
     out = r.json()
     assert 1 <= len(out["grasps"]) <= 5
@@ -36,29 +44,129 @@ def test_grasps_for_a_scene_cloud(server_url, cloud):
         assert np.allclose(pose[:3, 1], g["normal"], atol=1e-5)
         assert np.isclose(np.linalg.norm(g["quaternion_xyzw"]), 1.0)
     assert set(out["timing"]) == {"preprocess", "inference", "postprocess"}
+    assert out["server_timing"]["batch_requests"] >= 1 and out["server_timing"]["batch_neighbourhoods"] >= 4
+    assert out["server_timing"]["total"] >= out["timing"]["inference"]
+    assert out["table"] == {"height": 0.05, "source": "given"}
     assert out["model"]["trained"] is False  # the untrained placeholder says so
     assert len(out["point_quality"]) == len(out["cloud_points"])
+    assert out["request_id"] == "scene-1" == r.headers["x-request-id"]
+    assert "inference;dur=" in r.headers["server-timing"]
+
+
+def test_every_option_is_accepted_and_applied(server_url, cloud):
+    points, camera = cloud
+    body = {
+        "points": points.tolist(), "camera_position": camera.tolist(), "num_centers": 3,
+        "orbit_samples": 24, "min_quality": 0.0, "top_k": 50,
+        "workspace": {"lower": [-1, -1, 0.0], "upper": [1, 1, 1]},
+        "nms": {"translation": 0.02, "rotation_deg": 45},
+        "max_approach_angle_deg": 60, "table_collision": True, "collision_check": True,
+        "gripper": {"max_opening": 0.08, "palm_size": [0.063, 0.201, 0.066]},
+        "return_coefficients": True, "return_point_quality": True, "array_format": "base64",
+    }
+    r = post(server_url, body)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["table"]["source"] == "fit" and abs(out["table"]["height"] - 0.05) < 0.003
+    cos_limit = math.cos(math.radians(60))
+    for g in out["grasps"]:
+        assert -np.array(g["pose"])[2, 2] >= cos_limit - 1e-9  # approach within 60 deg of down
+    arrays = {k: np.frombuffer(base64.b64decode(out[k]["data"]), "<f4").reshape(out[k]["shape"])
+              for k in ("cloud_points", "coefficients", "point_quality")}
+    m = arrays["cloud_points"].shape[0]
+    assert arrays["coefficients"].shape == (m, 9) and arrays["point_quality"].shape == (m,)
+    predicted = ~np.isnan(arrays["coefficients"]).any(axis=1)
+    assert predicted.any() and (predicted == ~np.isnan(arrays["point_quality"])).all()
+
+
+def test_a_target_box_keeps_grasps_on_the_object(server_url, cloud):
+    points, camera = cloud
+    box = {"lower": [0.05, 0.05, 0.051], "upper": [0.15, 0.15, 0.3]}
+    body = {"points": points.tolist(), "camera_position": camera.tolist(), "min_quality": 0.0,
+            "top_k": 30, "table_height": 0.05, "target": {"box": box}}
+    r = post(server_url, body)
+    assert r.status_code == 200, r.text
+    grasps = r.json()["grasps"]
+    assert grasps and r.json()["server_timing"]["batch_neighbourhoods"] == 1
+    contacts = np.array([g["contact"] for g in grasps])
+    assert (contacts >= np.array(box["lower"]) - 1e-6).all() and (contacts <= np.array(box["upper"]) + 1e-6).all()
+
+
+def test_unversioned_path_answers_like_v1(server_url, cloud):
+    points, camera = cloud
+    body = {"points": points[:8000].tolist(), "camera_position": camera.tolist(), "num_centers": 1,
+            "min_quality": 0.0, "table_height": 0.05}
+    a = post(server_url, body).json()
+    b = httpx.post(f"{server_url}/grasps", json=body, timeout=120).json()
+    assert [g["pose"] for g in a["grasps"]] == [g["pose"] for g in b["grasps"]]
+
+
+OK = [[0.1, 0.1, 0.1]]
 
 
 @pytest.mark.parametrize(
-    "body, field",
+    "body, field, words",
     [
-        ({"points": [[0.1, 0.1, float("nan")]] * 10}, "points"),
-        ({"points": []}, "points"),
-        ({"points": [[0.1, 0.2]]}, "points"),
-        ({"points": [[0.1, 0.1, 0.1]], "colour": "red"}, "colour"),
-        ({"points": [[0.1, 0.1, 0.1]], "num_centers": 0}, "num_centers"),
-        ({"points": [[0.1, 0.1, 0.1]] * 3, "normals": [[0, 0, 1.0]]}, "normals"),
+        ({"points": [[0.1, 0.1, float("nan")]] * 10}, "points", "finite"),
+        ({"points": [[0.1, 0.1, float("inf")]] * 10}, "points", "finite"),
+        ({"points": [[0.1, 0.1, 1e39]] * 10}, "points", "float32"),
+        ({"points": []}, "points", "at least 1"),
+        ({"points": [[0.1, 0.2]]}, "points", ""),
+        ({"points": [["a", 0.2, 0.3]]}, "points", "number"),
+        ({"points": {"x": 1}}, "points", ""),
+        ({"points": OK, "colour": "red"}, "colour", "not permitted"),
+        ({"normals": OK}, "points", "required"),
+        ({"points": OK, "num_centers": 0}, "num_centers", "greater than or equal to 1"),
+        ({"points": OK, "num_centers": 65}, "num_centers", "less than or equal to 64"),
+        ({"points": OK, "top_k": 1001}, "top_k", "1000"),
+        ({"points": OK, "min_quality": 1.5}, "min_quality", "1"),
+        ({"points": OK, "nms": {"rotation_deg": 200}}, "nms.rotation_deg", "180"),
+        ({"points": OK, "nms": {"radius": 1}}, "nms.radius", "not permitted"),
+        ({"points": OK, "max_approach_angle_deg": 0}, "max_approach_angle_deg", "greater than 0"),
+        ({"points": OK, "array_format": "hex"}, "array_format", "list"),
+        ({"points": OK, "workspace": {"lower": [1, 1, 1], "upper": [0, 0, 0]}}, "workspace", "exceeds"),
+        ({"points": OK, "target": {}}, "target", "exactly one"),
+        ({"points": OK, "target": {"indices": [-1]}}, "target.indices", "greater than or equal to 0"),
+        ({"points": OK * 3, "normals": [[0, 0, 1.0]]}, "normals", "(3, 3)"),
+        ({"points": OK * 3, "normals": [[0, 0, 0]] * 3}, "normals", "shorter"),
+        ({"points": OK, "gripper": {"max_opening": -0.1}}, "gripper.max_opening", "greater than 0"),
+        ({"points": OK, "camera_position": [0, 0]}, "camera_position", ""),
+        ({"points": OK, "table_height": "low"}, "table_height", "number"),
     ],
 )
-def test_bad_input_is_a_422_naming_the_field(server_url, body, field):
-    # json.dumps writes NaN as the bare token NaN, as some clients do.
-    r = httpx.post(f"{server_url}/v1/grasps", content=json.dumps(body), timeout=30,
-                   headers={"content-type": "application/json"})
+def test_bad_input_is_a_422_naming_the_field_and_the_limit(server_url, body, field, words):
+    r = post(server_url, body)
     assert r.status_code == 422, r.text
-    assert field in r.text
+    out = r.json()
+    assert out["field"].startswith(field), out
+    assert words in out["detail"], out
+    assert out["request_id"] == r.headers["x-request-id"]
 
 
-def test_malformed_json_is_a_422(server_url):
-    r = httpx.post(f"{server_url}/v1/grasps", content=b"{not json", headers={"content-type": "application/json"})
-    assert r.status_code == 422
+def test_requests_the_pipeline_refuses_are_422_too(server_url, cloud):
+    points, _ = cloud
+    few = {"points": [[0.1, 0.1, 0.1]] * 50, "num_centers": 1}  # all removed as outliers
+    r = post(server_url, few)
+    assert r.status_code == 422 and r.json()["field"] == "points"
+    out_of_range = {"points": points.tolist(), "target": {"indices": [len(points)]}}
+    r = post(server_url, out_of_range)
+    assert r.status_code == 422 and r.json()["field"] == "target.indices", r.text
+    assert str(len(points)) in r.json()["detail"]
+    bad_gripper = {"points": points.tolist(), "gripper": {"max_opening": 0.01, "contact_clearance": 0.02}}
+    r = post(server_url, bad_gripper)
+    assert r.status_code == 422 and r.json()["field"] == "gripper", r.text
+    empty_target = {"points": points.tolist(), "target": {"box": {"lower": [5, 5, 5], "upper": [6, 6, 6]}}}
+    r = post(server_url, empty_target)
+    assert r.status_code == 422 and r.json()["field"] == "target", r.text
+
+
+@pytest.mark.parametrize("content", [b"{not json", b"[1, 2, 3]", b"", b"\xff\xfe", b'{"points": [[1,2,3]]'])
+def test_malformed_json_is_a_422(server_url, content):
+    r = httpx.post(f"{server_url}/v1/grasps", content=content, headers={"content-type": "application/json"})
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"]
+
+
+def test_unsupported_content_type_is_a_415(server_url):
+    r = httpx.post(f"{server_url}/v1/grasps", content=b"points", headers={"content-type": "text/plain"})
+    assert r.status_code == 415 and "application/octet-stream" in r.json()["detail"]

@@ -1,65 +1,147 @@
-"""``POST /v1/grasps``: a point cloud in, ranked grasps out."""
+"""``POST /v1/grasps`` (also ``POST /grasps``): a point cloud in, ranked grasps out."""
 
 from __future__ import annotations
 
-import numpy as np
-from fastapi import APIRouter, Request
+from typing import Any
 
-from orbitgrasp.model.detection import DetectionConfig
+from fastapi import APIRouter, Depends, Request
+from fastapi.responses import Response
 
-from ..schemas import ErrorResponse, GraspOut, GraspRequest, GraspResponse
+from .. import codec
+from ..deps import PredictorDep, SettingsDep, require_token
+from ..schemas import ErrorResponse, GraspOptions, GraspResponse
 
-router = APIRouter(tags=["grasps"])
+router = APIRouter(tags=["grasps"], dependencies=[Depends(require_token)])
+
+DESCRIPTION = """
+Detect grasps in one point cloud (z-up frame: robot base or world, metres).
+
+**Request bodies** (`Content-Type`):
+
+- `application/json`: a `GraspRequest` (points, optional normals, options).
+- `application/octet-stream`: the cloud as raw **little-endian IEEE 754 float32**, row-major,
+  no header: `N` rows of `x y z` (`columns=3`, default) or `x y z nx ny nz` (`columns=6`,
+  normals given). `N = len(body) / (4 * columns)`. In numpy:
+  `np.asarray(points, dtype='<f4').tobytes()`.
+- `application/x-npy`: one `.npy` file (`np.save`) of a float32 or float64 array `(N, 3)` or
+  `(N, 6)`. Nothing is unpickled: object arrays are refused.
+
+With a binary body the options are **query parameters**: the JSON options flattened (scalars
+as they are; vectors comma-separated, `camera_position=x,y,z`; boxes as `x0,y0,z0,x1,y1,z1`
+for `workspace` and `target_box`; nested fields joined by `_`, e.g. `nms_translation`,
+`gripper_max_opening`; `target_indices=1,2,3`). With a JSON body, query parameters are
+refused.
+
+**Response**: JSON (`GraspResponse`), grasps best first. Per-point arrays (`cloud_points`,
+`coefficients`, `point_quality`, when asked for) are nested lists, or with
+`array_format=base64` a `Float32Array`: `{"dtype": "<f4", "shape": [M, K], "data": base64}`,
+decoded by `np.frombuffer(base64.b64decode(data), '<f4').reshape(shape)`; NaN marks points
+without a prediction. The `Server-Timing` header repeats the stage times (milliseconds).
+
+**Errors**: 4xx with `ErrorResponse`, whose `detail` names the field and the limit: 413 body
+too large, 415 unsupported content type, 422 invalid input (shapes, NaN/inf, empty cloud, too
+many points, unknown fields, nothing above the table), 401 missing token, 503 queue full
+(with `Retry-After`).
+""".strip()
 
 
-def _nan_to_none(rows: np.ndarray) -> list:
-    return [None if np.isnan(r).any() else r.tolist() for r in rows]
+def _query_parameters() -> list[dict[str, Any]]:
+    """OpenAPI query parameters of the binary bodies, from :data:`codec.QUERY_PARAMETERS`."""
+    schema = GraspOptions.model_json_schema(ref_template="#/$defs/{model}")
+    defs = schema.get("$defs", {})
 
+    def field_schema(path: tuple[str, ...]) -> dict[str, Any]:
+        node: dict[str, Any] = schema
+        description = ""
+        for part in path:
+            props = node.get("properties", {})
+            node = props[part]
+            description = node.get("description", description)
+            if "$ref" in node:
+                node = defs[node["$ref"].rsplit("/", 1)[1]]
+            elif "anyOf" in node:
+                options = [o for o in node["anyOf"] if o.get("type") != "null"]
+                if options and "$ref" in options[0]:
+                    node = defs[options[0]["$ref"].rsplit("/", 1)[1]]
+                elif options:
+                    node = {**options[0], **{k: v for k, v in node.items() if k in ("description", "default")}}
+        return {**node, "description": description}
 
-@router.post(
-    "/v1/grasps",
-    response_model=GraspResponse,
-    summary="Detect grasps in a point cloud",
-    responses={422: {"model": ErrorResponse, "description": "invalid input (the field is named)"}},
-)
-def detect_grasps(body: GraspRequest, request: Request) -> GraspResponse:
-    predictor = request.app.state.predictor
-    config = DetectionConfig(
-        orbit_samples=body.orbit_samples,
-        min_quality=body.min_quality,
-        top_k=body.top_k,
-        table_height=body.table_height,
-    )
-    detection = predictor.detect(
-        np.asarray(body.points, dtype=np.float32),
-        normals=None if body.normals is None else np.asarray(body.normals, dtype=np.float32),
-        camera_position=None if body.camera_position is None else np.asarray(body.camera_position),
-        config=config,
-        num_centers=body.num_centers,
-        return_coefficients=body.return_coefficients,
-    )
-    g = detection.grasps
-    poses, quats = g.poses, g.quaternions_xyzw
-    grasps = [
-        GraspOut(
-            pose=poses[i].tolist(),
-            position=tuple(g.positions[i]),
-            quaternion_xyzw=tuple(quats[i]),
-            width=float(g.widths[i]),
-            quality=float(g.qualities[i]),
-            contact=tuple(g.contacts[i]),
-            normal=tuple(g.normals[i]),
-        )
-        for i in range(len(g))
+    params = [
+        {
+            "name": "columns",
+            "in": "query",
+            "required": False,
+            "description": "application/octet-stream: values per row, 3 (x y z) or 6 (x y z nx ny nz)",
+            "schema": {"type": "integer", "enum": [3, 6], "default": 3},
+        }
     ]
-    extra = body.return_coefficients or body.return_point_quality
-    return GraspResponse(
-        grasps=grasps,
-        cloud_points=detection.points.tolist() if extra else None,
-        coefficients=_nan_to_none(detection.coefficients) if body.return_coefficients else None,
-        point_quality=[None if np.isnan(q) else float(q) for q in detection.point_quality]
-        if body.return_point_quality
-        else None,
-        timing=detection.timing,
-        model={"name": predictor.card["name"], "version": predictor.card["version"], "trained": predictor.card["trained"]},
+    for name, (path, kind) in codec.QUERY_PARAMETERS.items():
+        node = field_schema(path)
+        if kind == "scalar":
+            s = {k: v for k, v in node.items() if k in ("type", "minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum", "enum", "default")}
+            if node.get("const") is not None:
+                s["enum"] = [node["const"]]
+        else:
+            number = r"-?[0-9.eE+-]+"
+            count = {"vec3": 3, "box": 6}.get(kind)
+            pattern = rf"^{number}(,{number}){{{count - 1}}}$" if count else r"^[0-9]+(,[0-9]+)*$"
+            s = {"type": "string", "pattern": pattern}
+        description = node.get("description", "")
+        if kind == "box":
+            description += " (x0,y0,z0,x1,y1,z1)"
+        params.append({"name": name, "in": "query", "required": False, "description": description, "schema": s})
+    return params
+
+
+OPENAPI_EXTRA = {
+    "parameters": _query_parameters(),
+    "requestBody": {
+        "required": True,
+        "content": {
+            codec.JSON_TYPE: {"schema": {"$ref": "#/components/schemas/GraspRequest"}},
+            codec.OCTET_TYPE: {"schema": {"type": "string", "format": "binary"}},
+            codec.NPY_TYPE: {"schema": {"type": "string", "format": "binary"}},
+        },
+    },
+}
+
+RESPONSES: dict[int | str, dict[str, Any]] = {
+    status: {"model": ErrorResponse, "description": text}
+    for status, text in (
+        (400, "unreadable request"),
+        (401, "missing or wrong bearer token"),
+        (408, "body not received in time"),
+        (413, "body too large"),
+        (415, "unsupported content type"),
+        (422, "invalid input (the field and the limit are named)"),
+        (503, "queue full or model loading (Retry-After)"),
+    )
+}
+
+
+async def detect_grasps(request: Request, predictor: PredictorDep, settings: SettingsDep) -> Response:
+    """Grasps for one cloud; bodies, query options and the answer as in :data:`DESCRIPTION`
+    (the operation's OpenAPI text) and :mod:`orbitgrasp.service.codec`."""
+    call = await codec.call_from_request(
+        request,
+        max_body_bytes=settings.max_body_bytes,
+        body_timeout_s=settings.body_timeout_s,
+        max_points=settings.max_points,
+    )
+    outcome = await predictor.detect(call)
+    return codec.http_response(call, outcome, predictor.card, request.scope["state"]["request_id"])
+
+
+for _path, _operation in (("/v1/grasps", "detect_grasps"), ("/grasps", "detect_grasps_unversioned")):
+    router.add_api_route(
+        _path,
+        detect_grasps,
+        methods=["POST"],
+        response_model=GraspResponse,
+        summary="Detect grasps in a point cloud" + ("" if _path.startswith("/v1") else " (same as /v1/grasps)"),
+        description=DESCRIPTION,
+        operation_id=_operation,
+        responses=RESPONSES,
+        openapi_extra=OPENAPI_EXTRA,
     )

@@ -1,0 +1,157 @@
+"""Collision of the hand with the observed cloud: boxes in the hand frame against points.
+
+The hand is a union of axis-aligned boxes in the hand frame of :mod:`orbitgrasp.model.grasp`
+(origin at the TCP, z = approach, y = closing direction), built from a
+:class:`~orbitgrasp.model.grasp.GripperSpec` and :class:`CollisionConfig`:
+
+- the two finger boxes (``finger_box``), their inner faces at ``|y| = max_opening / 2``
+  (the open hand), their far end at the fingertips, ``tip_ahead_of_tcp`` ahead of the TCP;
+- the volume between the fingers behind the pads (``|x| <= gap_half_width``,
+  ``|y| < max_opening / 2``, from ``finger_depth`` behind the tips back to the finger
+  boxes' rear end): an object may sit between the pads, not deeper;
+- the hand body (``palm_size``), from the flange (``tcp_to_hand_origin`` behind the TCP)
+  forward.
+
+A grasp collides when more than ``max_points`` cloud points lie inside the (``margin``
+inflated) boxes. Points within ``table_margin`` above a known table are the table, which
+:func:`orbitgrasp.model.orbit.table_backoff` checks exactly, and are ignored here. Only
+observed points are obstacles: a finger entering an object through a face no camera saw
+is not detected.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .errors import InvalidInputError
+from .grasp import PANDA, GripperSpec
+
+__all__ = ["CollisionConfig", "hand_boxes", "hand_collision_counts"]
+
+#: Grasps per chunk of the point-in-box test (bounds the temporaries to tens of MB).
+_CHUNK = 128
+
+
+@dataclass(frozen=True)
+class CollisionConfig:
+    """Thresholds of the cloud collision check (lengths in metres).
+
+    Attributes:
+        palm_size: full extents ``(x, y, z)`` of the hand body, from the flange forward
+            (default: the Panda hand, 6.3 x 20.1 x 6.6 cm).
+        gap_half_width: half-extent along ``x`` of the volume between the fingers behind
+            the pads.
+        margin: every box is inflated by this on each side.
+        max_points: a grasp collides when more points than this lie inside the hand
+            (a tolerance for sensor noise).
+        table_margin: points less than this above a known table are ignored.
+        max_checks: at most this many candidate orientations, the most probable, are
+            checked per cloud; the others are dropped when the check is on.
+    """
+
+    palm_size: tuple[float, float, float] = (0.063, 0.201, 0.066)
+    gap_half_width: float = 0.02
+    margin: float = 0.0
+    max_points: int = 0
+    table_margin: float = 0.004
+    max_checks: int = 1024
+
+    def __post_init__(self) -> None:
+        size = tuple(float(v) for v in self.palm_size)
+        if len(size) != 3 or not all(math.isfinite(v) and v > 0 for v in size):
+            raise InvalidInputError(f"palm_size must be 3 positive lengths, got {self.palm_size}", field="palm_size")
+        object.__setattr__(self, "palm_size", size)
+        for name in ("gap_half_width", "margin", "table_margin"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise InvalidInputError(f"{name} must be finite and >= 0, got {v}", field=name)
+        if self.max_points < 0:
+            raise InvalidInputError(f"max_points must be >= 0, got {self.max_points}", field="max_points")
+        if self.max_checks < 1:
+            raise InvalidInputError(f"max_checks must be >= 1, got {self.max_checks}", field="max_checks")
+
+
+def hand_boxes(gripper: GripperSpec = PANDA, config: CollisionConfig = CollisionConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """The hand as boxes in the hand frame: ``(centres (B, 3), half_extents (B, 3))``, metres.
+
+    Rows: the two fingers (``+y``, ``-y``), the gap behind the pads, the hand body; every
+    half-extent already includes ``config.margin``.
+    """
+    fx, fy, fz = gripper.finger_box
+    half_open, tip = gripper.max_opening / 2.0, gripper.tip_ahead_of_tcp
+    finger_z = tip - fz / 2.0
+    gap_front, gap_back = tip - gripper.finger_depth, tip - fz
+    px, py, pz = config.palm_size
+    flange = -gripper.tcp_to_hand_origin
+    centres = np.array(
+        [
+            [0.0, half_open + fy / 2.0, finger_z],
+            [0.0, -(half_open + fy / 2.0), finger_z],
+            [0.0, 0.0, (gap_front + gap_back) / 2.0],
+            [0.0, 0.0, flange + pz / 2.0],
+        ]
+    )
+    halves = np.array(
+        [
+            [fx / 2.0, fy / 2.0, fz / 2.0],
+            [fx / 2.0, fy / 2.0, fz / 2.0],
+            [config.gap_half_width, half_open, max(gap_front - gap_back, 0.0) / 2.0],
+            [px / 2.0, py / 2.0, pz / 2.0],
+        ]
+    )
+    return centres, halves + config.margin
+
+
+def hand_collision_counts(
+    positions: np.ndarray,
+    rotations: np.ndarray,
+    obstacles: np.ndarray,
+    *,
+    gripper: GripperSpec = PANDA,
+    config: CollisionConfig = CollisionConfig(),
+    table_height: float | None = None,
+) -> np.ndarray:
+    """Cloud points inside the hand of each grasp.
+
+    Args:
+        positions: ``(G, 3)`` TCPs, world frame, metres.
+        rotations: ``(G, 3, 3)`` hand frames (columns ``x, y, z``).
+        obstacles: ``(M, 3)`` observed world points.
+        gripper, config: the hand and the thresholds.
+        table_height: z of a known table; points below ``table_height + table_margin``
+            are ignored. ``None``: every point counts.
+
+    Returns:
+        ``(G,)`` int64 counts; a grasp collides where the count exceeds ``config.max_points``.
+    """
+    pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    rot = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    pts = np.asarray(obstacles, dtype=np.float64).reshape(-1, 3)
+    g = pos.shape[0]
+    counts = np.zeros(g, dtype=np.int64)
+    if table_height is not None:
+        pts = pts[pts[:, 2] >= table_height + config.table_margin]
+    if g == 0 or pts.shape[0] == 0:
+        return counts
+    centres, halves = hand_boxes(gripper, config)
+    reach = float(np.max(np.linalg.norm(np.abs(centres) + halves, axis=1)))
+    tree = cKDTree(pts)
+    for lo in range(0, g, _CHUNK):
+        hi = min(lo + _CHUNK, g)
+        near = tree.query_ball_point(pos[lo:hi], reach, return_sorted=False)
+        sizes = np.fromiter((len(r) for r in near), dtype=np.int64, count=hi - lo)
+        if sizes.sum() == 0:
+            continue
+        owner = np.repeat(np.arange(lo, hi), sizes)
+        index = np.fromiter((i for r in near for i in r), dtype=np.int64, count=int(sizes.sum()))
+        # Hand-frame coordinates: R^T (p - t), as rows (p - t) @ R.
+        local = np.einsum("ni,nij->nj", pts[index] - pos[owner], rot[owner])
+        inside = np.zeros(local.shape[0], dtype=bool)
+        for c, h in zip(centres, halves):
+            inside |= (np.abs(local - c) <= h).all(axis=1)
+        counts += np.bincount(owner[inside], minlength=g)
+    return counts

@@ -1,0 +1,212 @@
+"""Service benchmark (run by hand): latency, throughput and serving overhead over HTTP.
+
+``python -m orbitgrasp.service.benchmarks`` starts ``orbitgrasp serve`` on a free loopback
+port (or measures ``--url``), then for each body format (JSON, raw float32) and each
+number of concurrent clients (1, 4, 16) sends ``--requests`` detections of one
+``--points``-point synthetic depth cloud and prints a table:
+
+- latency p50 / p99 (client side, seconds) and throughput (requests per second);
+- ``queue`` p50: the wait for the network (batching, busy model);
+- ``overhead`` p50 (milliseconds): client latency minus the model's stages (preprocess,
+  inference, postprocess) minus the queue wait: what serving adds end to end (body
+  transfer and parsing, validation, framework, response encoding, loopback, the client);
+  ``in server``: the same within the server (its ``server_timing.total``);
+- mean requests per network forward;
+- the server's resident memory (RSS) now and at its peak.
+
+``--preset l3m2`` serves random weights of that preset (the largest, for the memory
+figure). Use ``OMP_WAIT_POLICY=PASSIVE`` on a shared machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
+
+__all__ = ["main", "run_config"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _start(preset: str | None, env: dict[str, str]) -> tuple[subprocess.Popen, str, Path | None]:
+    weights = None
+    args = []
+    if preset is not None:
+        import torch
+
+        from orbitgrasp.model.config import get_preset
+        from orbitgrasp.model.network import GraspQualityNet
+        from orbitgrasp.model.weights import save_weights
+
+        torch.manual_seed(0)
+        weights = Path(tempfile.mkdtemp()) / f"random-{preset}.safetensors"
+        save_weights(GraspQualityNet(get_preset(preset)), weights, {"name": f"random-{preset}", "version": "0"})
+        args = ["--model", str(weights)]
+    port = _free_port()
+    log = open(Path(tempfile.gettempdir()) / f"orbitgrasp-bench-{port}.log", "w")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "orbitgrasp", "serve", "--host", "127.0.0.1", "--port", str(port), *args],
+        env={**os.environ, "ORBITGRASP_LOG_LEVEL": "warning", **env},
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited; see {log.name}")
+        try:
+            if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                return proc, url, weights
+        except httpx.TransportError:
+            pass
+        time.sleep(0.3)
+    proc.kill()
+    raise RuntimeError("server not ready in 300 s")
+
+
+def _rss_mib(pid: int) -> tuple[float, float]:
+    """(current, peak) resident memory of a process, MiB (Linux /proc)."""
+    fields = {}
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        key, _, value = line.partition(":")
+        fields[key] = value.strip()
+    kib = lambda k: float(fields.get(k, "0 kB").split()[0])  # noqa: E731
+    return kib("VmRSS") / 1024.0, kib("VmHWM") / 1024.0
+
+
+def _requests(points: np.ndarray, camera: np.ndarray, fmt: str, options: dict[str, Any]) -> dict[str, Any]:
+    if fmt == "json":
+        body = {"points": points.astype(np.float64).tolist(), "camera_position": camera.tolist(), **options}
+        import orjson
+
+        return {"content": orjson.dumps(body), "headers": {"content-type": "application/json"}}
+    params = {**options, "camera_position": ",".join(repr(float(v)) for v in camera)}
+    return {
+        "content": np.ascontiguousarray(points, "<f4").tobytes(),
+        "params": params,
+        "headers": {"content-type": "application/octet-stream"},
+    }
+
+
+def run_config(url: str, request: dict[str, Any], clients: int, total: int, token: str | None = None) -> dict[str, float]:
+    """``total`` requests from ``clients`` threads; latency, throughput, overhead, batch size."""
+    lat, queue, overhead, inside, batch, errors = [], [], [], [], [], []
+    lock = threading.Lock()
+    counter = iter(range(total))
+    headers = dict(request.get("headers", {}))
+    if token:
+        headers["authorization"] = f"Bearer {token}"
+
+    def client() -> None:
+        with httpx.Client(timeout=600) as http:
+            while True:
+                with lock:
+                    if next(counter, None) is None:
+                        return
+                t0 = time.perf_counter()
+                r = http.post(f"{url}/v1/grasps", content=request["content"], params=request.get("params"),
+                              headers=headers)
+                seconds = time.perf_counter() - t0
+                if r.status_code != 200:
+                    with lock:
+                        errors.append(r.status_code)
+                    continue
+                out = r.json()
+                model = sum(out["timing"].values())
+                q = out["server_timing"]["queue"]
+                with lock:
+                    lat.append(seconds)
+                    queue.append(q)
+                    overhead.append(seconds - model - q)
+                    inside.append(out["server_timing"]["total"] - model - q)
+                    batch.append(out["server_timing"]["batch_requests"])
+
+    start = time.perf_counter()
+    threads = [threading.Thread(target=client) for _ in range(clients)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - start
+    if not lat:
+        raise RuntimeError(f"every request failed: {errors[:5]}")
+    return {
+        "p50": float(np.percentile(lat, 50)),
+        "p99": float(np.percentile(lat, 99)),
+        "throughput": len(lat) / wall,
+        "queue_p50": float(np.percentile(queue, 50)),
+        "overhead_ms_p50": 1000.0 * float(np.percentile(overhead, 50)),
+        "server_ms_p50": 1000.0 * float(np.percentile(inside, 50)),
+        "batch_mean": float(np.mean(batch)),
+        "errors": float(len(errors)),
+        "n": float(len(lat)),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--url", help="measure this running service instead of starting one")
+    parser.add_argument("--token", default=os.environ.get("ORBITGRASP_TOKEN"))
+    parser.add_argument("--clients", default="1,4,16", help="comma-separated concurrent client counts")
+    parser.add_argument("--formats", default="json,binary")
+    parser.add_argument("--requests", type=int, default=16, help="requests per configuration (at least 2 per client)")
+    parser.add_argument("--points", type=int, default=20000)
+    parser.add_argument("--num-centers", type=int, default=2)
+    parser.add_argument("--preset", default=None, help="serve random weights of this preset (e.g. l3m2)")
+    parser.add_argument("--queue-size", type=int, default=64)
+    args = parser.parse_args(argv)
+
+    scene = synthetic_depth_scene(seed=1)
+    keep = np.random.default_rng(0).permutation(len(scene.points))[: args.points]
+    points = scene.points[keep]
+    options = {"num_centers": args.num_centers, "min_quality": 0.0, "top_k": 20, "table_height": 0.05}
+    proc = weights = None
+    url = args.url
+    if url is None:
+        proc, url, weights = _start(args.preset, {"ORBITGRASP_QUEUE_SIZE": str(args.queue_size)})
+    try:
+        card = httpx.get(f"{url}/v1/model", headers={"authorization": f"Bearer {args.token}"} if args.token else None).json()
+        print(f"model {card.get('name')} ({card.get('preset') or card.get('config', {}).get('lmax')}), "
+              f"{args.points} points, k = {args.num_centers}, {os.cpu_count()} CPUs")
+        print(f"{'format':7} {'clients':>7} {'n':>4} {'p50 s':>7} {'p99 s':>7} {'req/s':>6} {'queue s':>8} "
+              f"{'overhead ms':>11} {'in server':>9} {'batch':>5}")
+        for fmt in args.formats.split(","):
+            request = _requests(points, scene.camera_position, fmt, options)
+            run_config(url, request, 1, 1, args.token)  # warm this path
+            for clients in (int(c) for c in args.clients.split(",")):
+                r = run_config(url, request, clients, max(args.requests, 2 * clients), args.token)
+                print(f"{fmt:7} {clients:7d} {int(r['n']):4d} {r['p50']:7.3f} {r['p99']:7.3f} {r['throughput']:6.2f} "
+                      f"{r['queue_p50']:8.3f} {r['overhead_ms_p50']:11.1f} {r['server_ms_p50']:9.1f} {r['batch_mean']:5.2f}"
+                      + (f"  ({int(r['errors'])} errors)" if r["errors"] else ""))
+        if proc is not None:
+            rss, peak = _rss_mib(proc.pid)
+            print(f"server RSS {rss:.0f} MiB, peak {peak:.0f} MiB")
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(timeout=60)
+        if weights is not None:
+            weights.unlink(missing_ok=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

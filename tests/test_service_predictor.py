@@ -1,0 +1,169 @@
+"""The predictor behind HTTP and gRPC: dynamic batching, independent answers, one shared core.
+
+One real server on 127.0.0.1 with gRPC beside HTTP and a long batching window (2 s), so
+concurrent requests are merged whenever they overlap.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import threading
+
+import grpc
+import httpx
+import numpy as np
+import pytest
+from conftest import free_port, start_server
+
+from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
+from orbitgrasp.service._proto import grasps_pb2, grasps_pb2_grpc
+
+OPTIONS = {"num_centers": 2, "min_quality": 0.0, "top_k": 10, "table_height": 0.05}
+
+
+@pytest.fixture(scope="module")
+def server():
+    grpc_port = free_port()
+    proc, url = start_server("--grpc-port", str(grpc_port), env={"ORBITGRASP_BATCH_MAX_DELAY_MS": "2000"})
+    try:
+        yield url, f"127.0.0.1:{grpc_port}"
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+@pytest.fixture(scope="module")
+def clouds():
+    out = []
+    for seed in (5, 7):  # two scenes, two different 10k-point samples of each
+        s = synthetic_depth_scene(seed=seed)
+        order = np.random.default_rng(seed).permutation(len(s.points))
+        out += [(s.points[order[:10000]], s.camera_position), (s.points[order[-10000:]], s.camera_position)]
+    return out
+
+
+def detect_http(url: str, points: np.ndarray, camera: np.ndarray, **extra) -> dict:
+    params = {**OPTIONS, "camera_position": ",".join(repr(float(v)) for v in camera), **extra}
+    r = httpx.post(f"{url}/v1/grasps", params=params, content=np.ascontiguousarray(points, "<f4").tobytes(),
+                   headers={"content-type": "application/octet-stream"}, timeout=120)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def in_parallel(*jobs):
+    """Run the callables at once (released together by a barrier); their results in order."""
+    barrier = threading.Barrier(len(jobs))
+    results, errors = [None] * len(jobs), []
+
+    def run(i, job):
+        barrier.wait()
+        try:
+            results[i] = job()
+        except Exception as exc:  # re-raised in the test thread
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=(i, j)) for i, j in enumerate(jobs)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    if errors:
+        raise errors[0]
+    return results
+
+
+def same_grasps(a: list, b: list) -> None:
+    assert len(a) == len(b)
+    for ga, gb in zip(a, b):
+        np.testing.assert_allclose(ga["pose"], gb["pose"], atol=1e-6)
+        assert abs(ga["quality"] - gb["quality"]) < 1e-6
+
+
+def batch_sizes(url: str) -> tuple[float, float]:
+    """(forwards with 1 request, all forwards) from /metrics."""
+    text = httpx.get(f"{url}/metrics").text
+    ones = float(re.search(r'^orbitgrasp_batch_size_bucket\{le="1.0"\} (\S+)$', text, re.M).group(1))
+    total = float(re.search(r"^orbitgrasp_batch_size_count (\S+)$", text, re.M).group(1))
+    return ones, total
+
+
+def test_concurrent_clients_get_the_answers_they_get_alone(server, clouds):
+    url, _ = server
+    alone = [detect_http(url, p, c) for p, c in clouds]
+    assert all(a["server_timing"]["batch_requests"] == 1 for a in alone)
+    ones_before, total_before = batch_sizes(url)
+    together = in_parallel(*[lambda p=p, c=c: detect_http(url, p, c) for p, c in clouds])
+    for a, t in zip(alone, together):
+        same_grasps(a["grasps"], t["grasps"])
+    assert sum(len(a["grasps"]) for a in alone) >= 10
+    assert max(t["server_timing"]["batch_requests"] for t in together) > 1
+    ones, total = batch_sizes(url)
+    assert total - total_before < len(clouds)  # fewer forwards than requests
+    assert total - ones > total_before - ones_before  # a forward with more than one request
+
+
+def test_grpc_answers_like_http(server, clouds):
+    url, target = server
+    for points, camera in clouds:  # the first cloud the placeholder finds grasps on
+        http = detect_http(url, points, camera, return_point_quality="true")
+        if http["grasps"]:
+            break
+    with grpc.insecure_channel(target) as channel:
+        stub = grasps_pb2_grpc.GraspServiceStub(channel)
+        request = grasps_pb2.DetectRequest(
+            cloud=grasps_pb2.Float32Array(shape=list(points.shape), data=np.ascontiguousarray(points, "<f4").tobytes()),
+            camera_position=grasps_pb2.Vec3(x=camera[0], y=camera[1], z=camera[2]),
+            num_centers=2, min_quality=0.0, top_k=10, table_height=0.05, return_point_quality=True,
+        )
+        reply, call = stub.Detect.with_call(request, metadata=(("x-request-id", "grpc-1"),), timeout=120)
+        card = stub.GetModel(grasps_pb2.GetModelRequest(), timeout=10)
+    grpc_grasps = [{"pose": np.reshape(g.pose, (4, 4)).tolist(), "quality": g.quality} for g in reply.grasps]
+    same_grasps(http["grasps"], grpc_grasps)
+    assert grpc_grasps
+    quality = np.frombuffer(reply.point_quality.data, "<f4").reshape(tuple(reply.point_quality.shape))
+    np.testing.assert_allclose(quality, np.array(http["point_quality"], dtype=np.float64), atol=1e-6, equal_nan=True)
+    assert reply.request_id == "grpc-1" and ("x-request-id", "grpc-1") in tuple(call.initial_metadata())
+    assert reply.table.source == "given" and reply.model.name == http["model"]["name"]
+    assert json.loads(card.card_json) == httpx.get(f"{url}/v1/model").json()
+
+
+def test_grpc_bad_input_is_invalid_argument_naming_the_field(server):
+    _, target = server
+    with grpc.insecure_channel(target) as channel:
+        stub = grasps_pb2_grpc.GraspServiceStub(channel)
+        cases = [
+            (grasps_pb2.DetectRequest(cloud=grasps_pb2.Float32Array(shape=[2, 3], data=b"\0" * 24), num_centers=0), "num_centers"),
+            (grasps_pb2.DetectRequest(cloud=grasps_pb2.Float32Array(shape=[2, 3], data=b"\0" * 20)), "cloud.data"),
+            (grasps_pb2.DetectRequest(cloud=grasps_pb2.Float32Array(shape=[2, 4], data=b"\0" * 32)), "cloud.shape"),
+            (grasps_pb2.DetectRequest(), "cloud.shape"),
+            (grasps_pb2.DetectRequest(cloud=grasps_pb2.Float32Array(shape=[1, 3], data=np.full(3, np.nan, "<f4").tobytes())), "points"),
+        ]
+        for request, field in cases:
+            with pytest.raises(grpc.RpcError) as info:
+                stub.Detect(request, timeout=30)
+            assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            assert info.value.details().startswith(field), info.value.details()
+
+
+def test_http_and_grpc_requests_share_one_forward(server, clouds):
+    url, target = server
+    (p0, c0), (p1, c1) = clouds[1], clouds[2]
+
+    def over_grpc():
+        with grpc.insecure_channel(target) as channel:
+            stub = grasps_pb2_grpc.GraspServiceStub(channel)
+            request = grasps_pb2.DetectRequest(
+                cloud=grasps_pb2.Float32Array(shape=list(p1.shape), data=np.ascontiguousarray(p1, "<f4").tobytes()),
+                camera_position=grasps_pb2.Vec3(x=c1[0], y=c1[1], z=c1[2]),
+                num_centers=2, min_quality=0.0, top_k=10, table_height=0.05,
+            )
+            return stub.Detect(request, timeout=120)
+
+    http, rpc = in_parallel(lambda: detect_http(url, p0, c0), over_grpc)
+    assert http["server_timing"]["batch_requests"] == 2 == rpc.server_timing.batch_requests
+    assert http["server_timing"]["batch_neighbourhoods"] == 4
