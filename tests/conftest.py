@@ -63,17 +63,22 @@ def server_log(proc: subprocess.Popen) -> str:
     return log.read()
 
 
+def stop_server(proc: subprocess.Popen) -> None:
+    """Terminate a server from :func:`start_server` (SIGTERM, then SIGKILL after 30 s)."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
 @pytest.fixture(scope="session")
 def server_url() -> Iterator[str]:
     proc, url = start_server()
     try:
         yield url
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_server(proc)
 
 
 @pytest.fixture(scope="session")

@@ -6,14 +6,13 @@ from __future__ import annotations
 import json
 import re
 import socket
-import subprocess
 import time
 from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import numpy as np
 import pytest
-from conftest import start_server
+from conftest import start_server, stop_server
 
 from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
 
@@ -39,11 +38,7 @@ def strict():
     try:
         yield url
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_server(proc)
 
 
 @pytest.fixture(scope="module")

@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
 import threading
 
 import grpc
 import httpx
 import numpy as np
 import pytest
-from conftest import free_port, start_server
+from conftest import free_port, start_server, stop_server
 
 from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
 from orbitgrasp.service._proto import grasps_pb2, grasps_pb2_grpc
@@ -30,11 +29,7 @@ def server():
     try:
         yield url, f"127.0.0.1:{grpc_port}"
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_server(proc)
 
 
 @pytest.fixture(scope="module")
