@@ -31,7 +31,7 @@ import numpy as np
 from .bullet import World
 from .camera import multi_view, observe, random_view
 from .execution import ExecutionConfig, GraspOutcome, execute_grasp
-from .hand import Hand
+from .hand import Hand, resolve_hand_urdf
 from .objects import ObjectSet, resolve
 from .planners import GraspPlanner, make_planner
 from .scene import TABLE_HEIGHT, Scene
@@ -177,16 +177,6 @@ def summarize(results: list[RunResult], config: BenchmarkConfig, planner: str) -
     )
 
 
-def _hand_urdf(config: BenchmarkConfig) -> Path | None:
-    if config.hand is not None:
-        return None if config.hand == "builtin" else Path(config.hand)
-    if config.objects is not None:
-        candidate = Path(config.objects) / "panda" / "hand.urdf"
-        if candidate.exists():
-            return candidate
-    return None
-
-
 def _approach_angle_deg(rotation: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(-rotation[2, 2], -1.0, 1.0))))
 
@@ -201,7 +191,7 @@ def run_one(
     """All rounds of one run, in one PyBullet world."""
     rng = np.random.default_rng([config.seed, run])
     object_set: ObjectSet = resolve(config.objects, config.scene, "test")
-    hand_urdf = _hand_urdf(config)
+    hand_urdf = resolve_hand_urdf(config.hand, config.objects)
     objects_root = Path(config.objects) if config.objects is not None else None
     rounds: list[RoundRecord] = []
     attempts: list[AttemptRecord] = []

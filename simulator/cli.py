@@ -11,20 +11,25 @@ from pathlib import Path
 __all__ = ["benchmark_main", "benchmark_parser", "datagen_main", "datagen_parser", "prepare_main"]
 
 
+def _scene_arguments(p: argparse.ArgumentParser, split: str) -> None:
+    """The options benchmark and datagen share: scene, view, seed, objects, hand."""
+    p.add_argument("--scene", choices=["pile", "packed"], default="pile")
+    p.add_argument("--view", choices=["single", "multi"], default="single")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--objects", type=Path, default=None,
+                   help=f"root of a VGN-layout object folder (its <scene>/{split} split); default: the built-in set")
+    p.add_argument("--hand", default=None,
+                   help="hand URDF, or 'builtin'; default: <objects>/panda/hand.urdf when present, else built in")
+
+
 def benchmark_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="orbitgrasp benchmark",
         description="Clutter-removal benchmark in PyBullet (VGN protocol): GSR and DR per run.",
     )
-    p.add_argument("--scene", choices=["pile", "packed"], default="pile")
-    p.add_argument("--view", choices=["single", "multi"], default="single")
+    _scene_arguments(p, "test")
     p.add_argument("--rounds", type=int, default=100, help="rounds per run (default 100)")
     p.add_argument("--runs", type=int, default=1, help="independent runs (default 1; the protocol uses 5)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--objects", type=Path, default=None,
-                   help="root of a VGN-layout object folder (its <scene>/test split); default: the built-in set")
-    p.add_argument("--hand", default=None,
-                   help="hand URDF, or 'builtin'; default: <objects>/panda/hand.urdf when present, else built in")
     p.add_argument("--planner", default="model",
                    help="'model' (bundled weights), 'baseline', a .safetensors path, or a service URL")
     p.add_argument("--camera", choices=["orbitgrasp", "edgegrasp"], default="orbitgrasp",
@@ -73,14 +78,9 @@ def datagen_parser() -> argparse.ArgumentParser:
         prog="orbitgrasp datagen",
         description="Label orbit grasps in simulation into resumable shards (rerun to resume).",
     )
-    p.add_argument("--scene", choices=["pile", "packed"], default="pile")
-    p.add_argument("--view", choices=["single", "multi"], default="single")
+    _scene_arguments(p, "train")
     p.add_argument("--scenes", type=int, required=True, help="number of scenes")
     p.add_argument("--out", type=Path, required=True, help="dataset folder (shards, manifest.json)")
-    p.add_argument("--objects", type=Path, default=None,
-                   help="root of a VGN-layout object folder (its <scene>/train split); default: the built-in set")
-    p.add_argument("--hand", default=None, help="hand URDF or 'builtin' (default as for the benchmark)")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--scenes-per-shard", type=int, default=4)
     p.add_argument("--points-per-object", type=int, default=20)
     p.add_argument("--orientations", type=int, default=36)

@@ -44,7 +44,7 @@ from orbitgrasp.model.orbit import hand_rotations, orbit_directions, table_backo
 from .bullet import World, pose
 from .camera import Camera, multi_view, observe, random_view
 from .execution import GraspOutcome, execute_grasp
-from .hand import Hand
+from .hand import Hand, resolve_hand_urdf
 from .objects import resolve
 from .scene import TABLE_HEIGHT, Scene
 
@@ -114,14 +114,6 @@ class ShardStats:
     cpu_s: float
     wall_s: float
     max_rss_mb: float = 0.0
-
-
-def _hand_urdf(config: DatagenConfig) -> Path | None:
-    if config.hand is not None:
-        return None if config.hand == "builtin" else Path(config.hand)
-    if config.objects is not None and (Path(config.objects) / "panda" / "hand.urdf").exists():
-        return Path(config.objects) / "panda" / "hand.urdf"
-    return None
 
 
 def _camera_dict(camera: Camera) -> dict[str, Any]:
@@ -294,7 +286,7 @@ def generate_shard(config: DatagenConfig, index: int) -> tuple[Shard, ShardStats
     entries, parts, executed = [], [], 0
     with World() as world:
         for local, scene_id in enumerate(config.shard_scenes(index)):
-            entry, records, n_exec = label_scene(world, config, scene_id, hand_urdf=_hand_urdf(config))
+            entry, records, n_exec = label_scene(world, config, scene_id, hand_urdf=resolve_hand_urdf(config.hand, config.objects))
             records.scene[:] = local
             entries.append(entry)
             parts.append(records)

@@ -25,7 +25,7 @@ from orbitgrasp.model.grasp import PANDA, GripperSpec
 from ._cache import cache_root, write_text_once
 from .bullet import World, invert, pose, translation
 
-__all__ = ["HAND_HOME", "Hand", "builtin_hand_urdf"]
+__all__ = ["HAND_HOME", "Hand", "builtin_hand_urdf", "resolve_hand_urdf"]
 
 #: Where the hand waits between grasps: high above the workspace, pointing down.
 HAND_HOME = pose((0.15, 0.15, 0.8), np.diag([1.0, -1.0, -1.0]))
@@ -78,6 +78,16 @@ def builtin_hand_urdf(cache_dir: Path | None = None) -> Path:
     """Write (once, atomically) and return the built-in hand's URDF."""
     digest = hashlib.sha256(_BUILTIN_URDF.encode()).hexdigest()[:12]
     return write_text_once(cache_root(cache_dir) / "hand" / f"panda_hand_builtin-{digest}.urdf", _BUILTIN_URDF)
+
+
+def resolve_hand_urdf(hand: str | None, objects: str | Path | None) -> Path | None:
+    """The hand URDF to load: ``hand`` if given (``"builtin"``: ``None``, the built-in
+    hand), else ``<objects>/panda/hand.urdf`` when that exists, else ``None``."""
+    if hand is not None:
+        return None if hand == "builtin" else Path(hand)
+    if objects is not None and (Path(objects) / "panda" / "hand.urdf").exists():
+        return Path(objects) / "panda" / "hand.urdf"
+    return None
 
 
 class Hand:
