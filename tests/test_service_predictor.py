@@ -146,19 +146,35 @@ def test_grpc_bad_input_is_invalid_argument_naming_the_field(server):
 
 
 def test_http_and_grpc_requests_share_one_forward(server, clouds):
+    """Requests that overlap in the server share a forward, whichever protocol brought them.
+
+    Both connections are opened before the requests are released together, so they reach
+    the predictor within milliseconds; a request the batcher does not yet know about when
+    the other is ready runs alone (by design), so a loaded machine gets three tries.
+    """
     url, target = server
     (p0, c0), (p1, c1) = clouds[1], clouds[2]
+    request = grasps_pb2.DetectRequest(
+        cloud=grasps_pb2.Float32Array(shape=list(p1.shape), data=np.ascontiguousarray(p1, "<f4").tobytes()),
+        camera_position=grasps_pb2.Vec3(x=c1[0], y=c1[1], z=c1[2]),
+        num_centers=2, min_quality=0.0, top_k=10, table_height=0.05,
+    )
+    params = {**OPTIONS, "camera_position": ",".join(repr(float(v)) for v in c0)}
+    body = np.ascontiguousarray(p0, "<f4").tobytes()
+    with grpc.insecure_channel(target) as channel, httpx.Client(base_url=url, timeout=120) as client:
+        stub = grasps_pb2_grpc.GraspServiceStub(channel)
+        stub.GetModel(grasps_pb2.GetModelRequest(), timeout=30)  # connected before the race
+        assert client.get("/v1/model").status_code == 200
 
-    def over_grpc():
-        with grpc.insecure_channel(target) as channel:
-            stub = grasps_pb2_grpc.GraspServiceStub(channel)
-            request = grasps_pb2.DetectRequest(
-                cloud=grasps_pb2.Float32Array(shape=list(p1.shape), data=np.ascontiguousarray(p1, "<f4").tobytes()),
-                camera_position=grasps_pb2.Vec3(x=c1[0], y=c1[1], z=c1[2]),
-                num_centers=2, min_quality=0.0, top_k=10, table_height=0.05,
-            )
-            return stub.Detect(request, timeout=120)
+        def over_http():
+            r = client.post("/v1/grasps", params=params, content=body,
+                            headers={"content-type": "application/octet-stream"})
+            assert r.status_code == 200, r.text
+            return r.json()
 
-    http, rpc = in_parallel(lambda: detect_http(url, p0, c0), over_grpc)
+        for _ in range(3):
+            http, rpc = in_parallel(over_http, lambda: stub.Detect(request, timeout=120))
+            if http["server_timing"]["batch_requests"] == 2:
+                break
     assert http["server_timing"]["batch_requests"] == 2 == rpc.server_timing.batch_requests
     assert http["server_timing"]["batch_neighbourhoods"] == 4
