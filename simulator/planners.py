@@ -274,6 +274,9 @@ class HttpPlanner:
             per point (``info["cloud"]`` ``(M, 3)``, ``info["point_quality"]`` ``(M,)``);
             the grasps' ``scene_index`` is then filled (else it is -1).
         client: an existing :class:`orbitgrasp_client.OrbitGraspClient` (tests).
+        wire_format: the request body, ``"binary"`` (default: the cloud as raw float32,
+            the options in the query) or ``"json"``. The cloud is float32 either way, so
+            both give the same grasps.
     """
 
     def __init__(
@@ -287,6 +290,7 @@ class HttpPlanner:
         workspace: Workspace | None = BENCHMARK_WORKSPACE,
         return_point_quality: bool = False,
         client: Any = None,
+        wire_format: str = "binary",
     ) -> None:
         from orbitgrasp_client import OrbitGraspClient
 
@@ -310,7 +314,10 @@ class HttpPlanner:
         self.num_centers = num_centers
         self.workspace = workspace
         self.return_point_quality = return_point_quality
-        self.client = client or OrbitGraspClient(base_url=url, token=token, timeout=timeout)
+        self.wire_format = wire_format
+        self.client = client or OrbitGraspClient(
+            base_url=url, token=token, timeout=timeout, wire_format=wire_format
+        )
         self.name = url
 
     def close(self) -> None:
@@ -346,6 +353,7 @@ class HttpPlanner:
                 top_k=self.config.top_k or _MAX_TOP_K,
                 table_height=float(table_height),
                 return_point_quality=self.return_point_quality,
+                wire_format=self.wire_format,
             )
         except APIStatusError as e:
             # The cloud was validated here, so a 422 means nothing could be planned on it

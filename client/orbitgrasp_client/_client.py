@@ -1,50 +1,138 @@
-"""The synchronous client."""
+"""The clients: :class:`OrbitGraspClient` (sync) and :class:`AsyncOrbitGraspClient`.
+
+Both are thin: the request bodies and the reading of answers live in :mod:`._wire`, when
+to retry in :mod:`._retry`; a client only sends, waits and sends again.
+"""
 
 from __future__ import annotations
 
-import json
+import dataclasses
+import itertools
 import os
-from typing import TYPE_CHECKING, Any
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import httpx
-import numpy as np
 
 from ._constants import DEFAULT_BASE_URL, DEFAULT_TIMEOUT_S, ENV_BASE_URL, ENV_TOKEN
-from ._errors import APIConnectionError, APIStatusError, APITimeoutError
+from ._retry import RetryPolicy
 from ._types import DetectResponse
+from ._wire import (
+    DETECT_PATH,
+    DetectOptions,
+    WireFormat,
+    connection_error,
+    detect_body,
+    parse_detect,
+    parse_json,
+    resolve_wire_format,
+)
 
 if TYPE_CHECKING:
-    from typing_extensions import Self
+    from typing_extensions import Self, Unpack
 
-__all__ = ["OrbitGraspClient"]
+__all__ = ["AsyncOrbitGraspClient", "OrbitGraspClient"]
+
+_NO_RETRY = RetryPolicy(max_retries=0)
+Timeout = float | httpx.Timeout | None
 
 
-class OrbitGraspClient:
-    """A connection to one OrbitGrasp service.
+class _BaseClient:
+    """Settings and request building common to both clients (see :class:`OrbitGraspClient`)."""
 
-    Args:
-        base_url: service root; default ``$ORBITGRASP_URL`` or ``http://127.0.0.1:8000``.
-        token: bearer token; default ``$ORBITGRASP_TOKEN`` (none if unset).
-        timeout: seconds per request.
-        transport: an httpx transport (tests inject ``httpx.MockTransport``).
-
-    Use as a context manager, or call :meth:`close`.
-    """
+    _http_class: ClassVar[type[httpx.Client] | type[httpx.AsyncClient]]
 
     def __init__(
         self,
         *,
         base_url: str | None = None,
         token: str | None = None,
-        timeout: float = DEFAULT_TIMEOUT_S,
-        transport: httpx.BaseTransport | None = None,
+        timeout: Timeout = DEFAULT_TIMEOUT_S,
+        max_retries: int | None = None,
+        retry_policy: RetryPolicy | None = None,
+        wire_format: WireFormat = "auto",
+        transport: httpx.BaseTransport | httpx.AsyncBaseTransport | None = None,
     ) -> None:
-        self.base_url = base_url or os.environ.get(ENV_BASE_URL, DEFAULT_BASE_URL)
+        resolve_wire_format(wire_format, 0)  # validates it
+        self.base_url = (base_url or os.environ.get(ENV_BASE_URL) or DEFAULT_BASE_URL).rstrip("/")
         token = token if token is not None else os.environ.get(ENV_TOKEN)
+        policy = retry_policy or RetryPolicy()
+        if max_retries is not None:
+            policy = dataclasses.replace(policy, max_retries=max_retries)
+        self.retry_policy = policy
+        self.wire_format = wire_format
+        self.timeout = timeout
         headers = {"Authorization": f"Bearer {token}"} if token else {}
-        self._http = httpx.Client(
+        self._http: Any = self._http_class(
             base_url=self.base_url, timeout=timeout, headers=headers, transport=transport
         )
+
+    @property
+    def max_retries(self) -> int:
+        return self.retry_policy.max_retries
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(base_url={self.base_url!r}, wire_format={self.wire_format!r}, "
+            f"timeout={self.timeout!r}, max_retries={self.max_retries})"
+        )
+
+    def _build(
+        self,
+        method: str,
+        path: str,
+        *,
+        timeout: Timeout | None = None,
+        content: bytes | None = None,
+        headers: Mapping[str, str] | None = None,
+        params: Mapping[str, str] | None = None,
+    ) -> httpx.Request:
+        return self._http.build_request(
+            method,
+            path,
+            content=content,
+            headers=headers,
+            params=params,
+            timeout=httpx.USE_CLIENT_DEFAULT if timeout is None else timeout,
+        )
+
+    def _detect_request(
+        self, points: Any, normals: Any, wire_format: str | None, timeout: Timeout,
+        options: Mapping[str, Any],
+    ) -> httpx.Request:
+        body = detect_body(points, normals, options, wire_format or self.wire_format)
+        return self._build(
+            "POST", DETECT_PATH, timeout=timeout, content=body.content, headers=body.headers,
+            params=body.params,
+        )
+
+    @staticmethod
+    def _final(request: httpx.Request, outcome: httpx.Response | Exception) -> httpx.Response:
+        """The answer of the last try, or the client's error for its transport failure."""
+        if isinstance(outcome, Exception):
+            raise connection_error(outcome, request) from outcome
+        return outcome
+
+
+class OrbitGraspClient(_BaseClient):
+    """A connection to one OrbitGrasp service (synchronous).
+
+    Args (keyword-only):
+        base_url: service root; default ``$ORBITGRASP_URL`` or ``http://127.0.0.1:8000``.
+        token: bearer token; default ``$ORBITGRASP_TOKEN`` (none if unset).
+        timeout: seconds per request (float or :class:`httpx.Timeout`); default 30.
+        max_retries: retries after the first try on connect errors and 503 (default 2;
+            0 disables). What is retried and how long it waits: :mod:`orbitgrasp_client._retry`.
+        retry_policy: a full :class:`RetryPolicy` (backoff, jitter, sleep function).
+        wire_format: ``"auto"`` (raw float32 for clouds of >= 1000 points, JSON below),
+            ``"binary"`` or ``"json"``; :meth:`detect` can override it per call.
+        transport: an httpx transport (tests inject :class:`httpx.MockTransport`).
+
+    Use as a context manager, or call :meth:`close`. Every method raises the errors of
+    :mod:`orbitgrasp_client._errors` (``APIError`` and its subclasses).
+    """
+
+    _http_class = httpx.Client
 
     def __enter__(self) -> Self:
         return self
@@ -55,41 +143,33 @@ class OrbitGraspClient:
     def close(self) -> None:
         self._http.close()
 
-    def _request(
-        self, method: str, path: str, *, content: bytes | None = None, timeout: Any = None
-    ) -> Any:
-        """Send one request; map transport failures and error statuses to the client's errors."""
-        headers = {"content-type": "application/json"} if content is not None else None
+    def _attempt(self, request: httpx.Request) -> httpx.Response | Exception:
         try:
-            response = self._http.request(
-                method,
-                path,
-                content=content,
-                headers=headers,
-                timeout=httpx.USE_CLIENT_DEFAULT if timeout is None else timeout,
-            )
-        except httpx.TimeoutException as e:
-            raise APITimeoutError(f"{method} {path}: no answer within the timeout") from e
+            return self._http.send(request)
         except httpx.TransportError as e:
-            raise APIConnectionError(f"{method} {path}: cannot reach {self.base_url}: {e}") from e
-        if response.status_code >= 400:
-            raise APIStatusError(
-                _error_message(response),
-                status_code=response.status_code,
-                request_id=response.headers.get("x-request-id"),
-            )
-        return response.json()
+            return e
 
-    def _get(self, path: str) -> Any:
-        return self._request("GET", path)
+    def _send(self, request: httpx.Request, policy: RetryPolicy | None = None) -> httpx.Response:
+        policy = policy or self.retry_policy
+        for retries_taken in itertools.count():
+            outcome = self._attempt(request)
+            delay = policy.next_delay(retries_taken, outcome)
+            if delay is None:
+                return self._final(request, outcome)
+            policy.sleep(delay)
+        raise AssertionError("unreachable")
+
+    def _get(self, path: str, policy: RetryPolicy | None = None) -> Any:
+        return parse_json(self._send(self._build("GET", path), policy))
 
     def health(self) -> dict[str, Any]:
-        """``GET /healthz``: the service process is alive."""
+        """``GET /healthz``: the service process is alive (``{"status": "ok"}``)."""
         return self._get("/healthz")
 
     def ready(self) -> dict[str, Any]:
-        """``GET /readyz``: the model is loaded and warm (raises APIStatusError 503 if not)."""
-        return self._get("/readyz")
+        """``GET /readyz``: the model is loaded and warm. A probe of the present state: not
+        retried; raises :class:`ServiceUnavailableError` (503) while the model loads."""
+        return self._get("/readyz", _NO_RETRY)
 
     def model_info(self) -> dict[str, Any]:
         """``GET /v1/model``: name, version, config and weights checksum of the served model."""
@@ -100,86 +180,97 @@ class OrbitGraspClient:
         points: Any,
         *,
         normals: Any = None,
-        camera_position: Any = None,
-        num_centers: int | None = None,
-        orbit_samples: int | None = None,
-        min_quality: float | None = None,
-        top_k: int | None = None,
-        table_height: float | None = None,
-        return_coefficients: bool = False,
-        return_point_quality: bool = False,
-        timeout: float | None = None,
-        **options: Any,
+        wire_format: WireFormat | None = None,
+        timeout: Timeout = None,
+        **options: Unpack[DetectOptions],
     ) -> DetectResponse:
         """``POST /v1/grasps``: ranked grasps for one point cloud.
 
         Args:
             points: ``(N, 3)`` points in a z-up frame (robot base or world), metres.
-            normals: optional ``(N, 3)`` outward normals; the service estimates them when absent.
-            camera_position: ``(3,)`` camera position in the same frame; orients the
-                estimated normals towards the camera (recommended with a single view).
-            num_centers, orbit_samples, min_quality, top_k, table_height: detection
-                options; ``None`` leaves the service's default (10 centres, 36
-                approaches, quality >= 0.5, 20 grasps, table at the lowest point).
-            return_coefficients: also return the SH coefficients per preprocessed point.
-            return_point_quality: also return the best quality per preprocessed point.
+            normals: optional ``(N, 3)`` outward unit normals; estimated by the service
+                when absent.
+            wire_format: ``"auto"``, ``"binary"`` or ``"json"`` for this call (default: the
+                client's). Either format gives the same grasps (see :mod:`._wire`).
             timeout: seconds for this request (default: the client's timeout).
-            options: further request fields, sent verbatim (the service rejects unknown ones).
+            options: detection options (:class:`DetectOptions`: ``camera_position``,
+                ``num_centers``, ``min_quality``, ``top_k``, ``table_height``, ...); absent
+                or ``None``: the service's default (10 centres, 36 approaches, quality >=
+                0.5, 20 grasps, table fitted). An unknown name is sent, and the service
+                answers 422 naming it.
 
-        Values are sent as JSON numbers with full precision (float32 input round-trips
-        exactly). Non-finite values are sent as they are and the service answers 422.
+        Returns:
+            :class:`DetectResponse`, grasps best first, in the frame of ``points``.
+
+        Retried on connect errors and 503 (``POST /v1/grasps`` has no side effect, so a
+        repeat is harmless). NaN or infinite values are sent as they are; the service
+        answers 422 naming the field.
 
         Raises:
-            APIStatusError: the service refused the request (422 names the field at fault).
+            ValueError: ``points`` or ``normals`` not ``(N, 3)`` (checked before sending).
+            UnprocessableEntityError: the service refused the input (``field`` names it).
+            APIStatusError: any other error status.
             APIConnectionError, APITimeoutError: no answer.
         """
-        body: dict[str, Any] = {"points": _rows(points)}
-        if normals is not None:
-            body["normals"] = _rows(normals)
-        if camera_position is not None:
-            body["camera_position"] = np.asarray(camera_position, dtype=np.float64).tolist()
-        for name, value in (
-            ("num_centers", num_centers),
-            ("orbit_samples", orbit_samples),
-            ("min_quality", min_quality),
-            ("top_k", top_k),
-            ("table_height", table_height),
-        ):
-            if value is not None:
-                body[name] = value
-        if return_coefficients:
-            body["return_coefficients"] = True
-        if return_point_quality:
-            body["return_point_quality"] = True
-        body.update(options)
-        content = json.dumps(body, allow_nan=True, separators=(",", ":")).encode()
-        return DetectResponse.model_validate(
-            self._request("POST", "/v1/grasps", content=content, timeout=timeout)
-        )
+        return parse_detect(self._send(self._detect_request(points, normals, wire_format, timeout, options)))
 
 
-def _rows(values: Any) -> list:
-    """An array-like of numbers as nested lists of Python floats (exact for float32/64)."""
-    return np.asarray(values, dtype=np.float64).tolist()
+class AsyncOrbitGraspClient(_BaseClient):
+    """The asyncio form of :class:`OrbitGraspClient`: same arguments (``transport`` an
+    :class:`httpx.AsyncBaseTransport`), same methods as coroutines, ``async with`` or
+    :meth:`aclose`. Retries wait with ``retry_policy.async_sleep``."""
 
+    _http_class = httpx.AsyncClient
 
-def _error_message(response: httpx.Response) -> str:
-    """The readable part of an error body: ``detail`` (and ``field``), else the raw text."""
-    try:
-        payload = response.json()
-    except ValueError:
-        return response.text
-    if not isinstance(payload, dict) or "detail" not in payload:
-        return response.text
-    detail = payload["detail"]
-    if isinstance(detail, list):  # request validation: one entry per offending field
-        parts = []
-        for item in detail:
-            if isinstance(item, dict):
-                loc = ".".join(str(x) for x in item.get("loc", ()) if x != "body")
-                parts.append(f"{loc}: {item.get('msg', '')}" if loc else str(item.get("msg", "")))
-            else:
-                parts.append(str(item))
-        return "; ".join(parts)
-    field = payload.get("field")
-    return f"{detail} (field: {field})" if field else str(detail)
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def _attempt(self, request: httpx.Request) -> httpx.Response | Exception:
+        try:
+            return await self._http.send(request)
+        except httpx.TransportError as e:
+            return e
+
+    async def _send(self, request: httpx.Request, policy: RetryPolicy | None = None) -> httpx.Response:
+        policy = policy or self.retry_policy
+        for retries_taken in itertools.count():
+            outcome = await self._attempt(request)
+            delay = policy.next_delay(retries_taken, outcome)
+            if delay is None:
+                return self._final(request, outcome)
+            await policy.async_sleep(delay)
+        raise AssertionError("unreachable")
+
+    async def _get(self, path: str, policy: RetryPolicy | None = None) -> Any:
+        return parse_json(await self._send(self._build("GET", path), policy))
+
+    async def health(self) -> dict[str, Any]:
+        """As :meth:`OrbitGraspClient.health`."""
+        return await self._get("/healthz")
+
+    async def ready(self) -> dict[str, Any]:
+        """As :meth:`OrbitGraspClient.ready` (not retried)."""
+        return await self._get("/readyz", _NO_RETRY)
+
+    async def model_info(self) -> dict[str, Any]:
+        """As :meth:`OrbitGraspClient.model_info`."""
+        return await self._get("/v1/model")
+
+    async def detect(
+        self,
+        points: Any,
+        *,
+        normals: Any = None,
+        wire_format: WireFormat | None = None,
+        timeout: Timeout = None,
+        **options: Unpack[DetectOptions],
+    ) -> DetectResponse:
+        """As :meth:`OrbitGraspClient.detect`."""
+        request = self._detect_request(points, normals, wire_format, timeout, options)
+        return parse_detect(await self._send(request))

@@ -1,6 +1,23 @@
 """Every default of the client, in one place."""
 
 DEFAULT_BASE_URL = "http://127.0.0.1:8000"
+#: Seconds per request (connect, send, wait for the answer): a detection on a CPU takes ~1 s.
 DEFAULT_TIMEOUT_S = 30.0
 ENV_BASE_URL = "ORBITGRASP_URL"
 ENV_TOKEN = "ORBITGRASP_TOKEN"
+
+#: Retries after the first try (connect errors and 503 only).
+DEFAULT_MAX_RETRIES = 2
+#: Backoff before retry ``n`` (0-based): ``min(INITIAL * 2**n, MAX)``, less up to JITTER of it.
+INITIAL_RETRY_DELAY_S = 0.5
+MAX_RETRY_DELAY_S = 8.0
+RETRY_JITTER = 0.25
+#: A 503's ``Retry-After`` is honoured up to this many seconds (longer: the backoff above).
+MAX_RETRY_AFTER_S = 60.0
+
+#: ``wire_format="auto"`` sends clouds of at least this many points as raw float32
+#: (``application/octet-stream``), smaller ones as JSON.
+BINARY_MIN_POINTS = 1000
+
+JSON_TYPE = "application/json"
+OCTET_TYPE = "application/octet-stream"

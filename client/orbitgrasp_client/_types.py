@@ -1,19 +1,22 @@
 """Typed results of the service, mirroring the response bodies of ``POST /v1/grasps``.
 
-Fields keep the JSON shapes (lists); the ``*_array`` / ``*_matrix`` methods convert to
-numpy on access. Frames: the service's input frame (z-up robot base or world), metres.
-Hand frame of a grasp: z = approach, y = closing direction, x = y cross z, origin = the
-tool centre point (TCP).
+Fields keep the JSON shapes (lists, or :class:`Float32Array` for per-point arrays sent as
+base64); the ``*_array`` / ``*_matrix`` methods convert to numpy float64 on access.
+Frames: the frame the cloud was sent in (z-up robot base or world), metres. Hand frame
+of a grasp (the service's ``model/grasp.py``): z = approach direction, y = closing
+direction (along the contact normal), x = y × z, origin = the tool centre point (TCP),
+between the fingers. Quaternions are ``(x, y, z, w)``.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import base64
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["DetectResponse", "Grasp"]
+__all__ = ["DetectResponse", "Float32Array", "Grasp"]
 
 Vec3 = tuple[float, float, float]
 
@@ -39,6 +42,26 @@ class Grasp(BaseModel):
         """``(3, 3)`` hand frame ``[x, y, z]`` as columns."""
         return self.pose_matrix()[:3, :3]
 
+    def approach(self) -> np.ndarray:
+        """``(3,)`` unit approach direction (hand z) in the cloud's frame."""
+        return self.pose_matrix()[:3, 2]
+
+
+class Float32Array(BaseModel):
+    """A per-point array sent as base64 (``array_format="base64"``): little-endian float32,
+    row-major, NaN where the service made no prediction."""
+
+    model_config = ConfigDict(frozen=True)
+
+    dtype: Literal["<f4"] = "<f4"
+    shape: list[int]
+    data: str
+
+    def to_numpy(self) -> np.ndarray:
+        """The array, ``shape``, float64 (exact: every float32 is a float64)."""
+        raw = np.frombuffer(base64.b64decode(self.data), dtype="<f4")
+        return raw.reshape(self.shape).astype(np.float64)
+
 
 def _rows_or_nan(rows: list[list[float] | None]) -> np.ndarray:
     """Rows with ``None`` (no prediction) as NaN rows; ``(M, K)`` float64."""
@@ -58,21 +81,28 @@ class DetectResponse(BaseModel):
         cloud_points: the preprocessed cloud (``M`` points) that ``coefficients`` and
             ``point_quality`` refer to; only present when one of them was requested.
         coefficients: per preprocessed point ``(L+1)^2`` SH coefficients, ``None`` rows
-            where no prediction was made; only when requested.
+            (or NaN rows) where no prediction was made; only when requested.
         point_quality: per preprocessed point the best quality over its orbit, ``None``
-            where no prediction was made; only when requested.
+            (or NaN) where no prediction was made; only when requested.
+        table: ``height`` (metres, the cloud's z) and ``source`` (given, fit or lowest).
         timing: seconds per server-side stage (``preprocess``, ``inference``, ``postprocess``).
+        server_timing: ``parse``, ``queue``, ``total`` seconds and the batch the request
+            was merged into.
         model: name, version and ``trained`` flag of the model that answered.
+        request_id: the service's id of the request.
     """
 
     model_config = ConfigDict(frozen=True, protected_namespaces=())
 
     grasps: list[Grasp]
-    cloud_points: list[Vec3] | None = None
-    coefficients: list[list[float] | None] | None = None
-    point_quality: list[float | None] | None = None
+    cloud_points: list[Vec3] | Float32Array | None = None
+    coefficients: list[list[float] | None] | Float32Array | None = None
+    point_quality: list[float | None] | Float32Array | None = None
+    table: dict[str, Any] | None = None
     timing: dict[str, float] = Field(default_factory=dict)
+    server_timing: dict[str, float] = Field(default_factory=dict)
     model: dict[str, Any] = Field(default_factory=dict)
+    request_id: str | None = None
 
     def pose_matrices(self) -> np.ndarray:
         """``(G, 4, 4)`` float64 poses, best first."""
@@ -88,18 +118,24 @@ class DetectResponse(BaseModel):
         """``(M, 3)`` float64 preprocessed cloud, or ``None`` when not returned."""
         if self.cloud_points is None:
             return None
+        if isinstance(self.cloud_points, Float32Array):
+            return self.cloud_points.to_numpy().reshape(-1, 3)
         return np.asarray(self.cloud_points, dtype=np.float64).reshape(-1, 3)
 
     def coefficient_matrix(self) -> np.ndarray | None:
         """``(M, K)`` float64 SH coefficients (NaN rows: no prediction), or ``None``."""
         if self.coefficients is None:
             return None
+        if isinstance(self.coefficients, Float32Array):
+            return self.coefficients.to_numpy()
         return _rows_or_nan(self.coefficients)
 
     def point_quality_array(self) -> np.ndarray | None:
         """``(M,)`` float64 best quality per point (NaN: no prediction), or ``None``."""
         if self.point_quality is None:
             return None
+        if isinstance(self.point_quality, Float32Array):
+            return self.point_quality.to_numpy().reshape(-1)
         return np.asarray(
             [np.nan if q is None else q for q in self.point_quality], dtype=np.float64
         )

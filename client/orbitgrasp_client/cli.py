@@ -1,28 +1,128 @@
-"""``orbitgrasp-client``: talk to a running service from the shell."""
+"""``orbitgrasp-client``: talk to a running OrbitGrasp service from the shell.
+
+    orbitgrasp-client health
+    orbitgrasp-client detect cloud.ply --top 10 [--camera 0.5,0,0.6] [--json out.json]
+
+Errors print one line on stderr and exit 1 (bad arguments: 2).
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from collections.abc import Sequence
+
+import numpy as np
 
 from ._client import OrbitGraspClient
+from ._constants import DEFAULT_MAX_RETRIES, DEFAULT_TIMEOUT_S
 from ._errors import APIError
+from ._types import DetectResponse
+from ._wire import WIRE_FORMATS
+from .io import read_cloud
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="orbitgrasp-client", description=__doc__)
-    parser.add_argument("--url", default=None, help="service URL (default $ORBITGRASP_URL)")
-    parser.add_argument("--token", default=None, help="bearer token (default $ORBITGRASP_TOKEN)")
-    sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser("health", help="liveness, readiness and the served model")
-    args = parser.parse_args(argv)
+def _vec3(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
     try:
-        with OrbitGraspClient(base_url=args.url, token=args.token) as client:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected x,y,z numbers, got {text!r}") from None
+    if len(values) != 3:
+        raise argparse.ArgumentTypeError(f"expected 3 comma-separated numbers, got {text!r}")
+    return values  # type: ignore[return-value]
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="orbitgrasp-client",
+        description="Talk to a running OrbitGrasp service.",
+        epilog="Errors print one line on stderr and exit 1.",
+    )
+    parser.add_argument("--url", default=None, help="service URL (default $ORBITGRASP_URL, else http://127.0.0.1:8000)")
+    parser.add_argument("--token", default=None, help="bearer token (default $ORBITGRASP_TOKEN)")
+    parser.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, help="seconds per request (%(default)s)")
+    parser.add_argument("--retries", type=int, default=DEFAULT_MAX_RETRIES,
+                        help="retries on connect errors and 503 (%(default)s)")
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("health", help="liveness, readiness and the served model (JSON)")
+    det = sub.add_parser("detect", help="grasps for a cloud file (PLY, PCD, NPZ, NPY), as a table")
+    det.add_argument("cloud", help="the cloud: .ply, .pcd, .npz (points[, normals]) or .npy ((N, 3) or (N, 6)); "
+                                   "z-up frame, metres")
+    det.add_argument("--top", type=int, default=10, help="at most this many grasps (%(default)s)")
+    det.add_argument("--camera", type=_vec3, default=None, metavar="X,Y,Z",
+                     help="camera position in the cloud's frame (orients estimated normals)")
+    det.add_argument("--num-centers", type=int, default=None, help="k neighbourhood centres (service: 10)")
+    det.add_argument("--min-quality", type=float, default=None, help="drop grasps below this (service: 0.5)")
+    det.add_argument("--table-height", type=float, default=None,
+                     help="z of the table plane (service: fitted to the cloud)")
+    det.add_argument("--wire-format", choices=WIRE_FORMATS, default="auto",
+                     help="request body: raw float32 (binary), JSON, or auto (binary from 1000 points)")
+    det.add_argument("--json", dest="json_out", default=None, metavar="OUT",
+                     help="also write the whole answer to this JSON file ('-': stdout, no table)")
+    return parser
+
+
+def format_table(response: DetectResponse) -> str:
+    """The grasps as a text table: rank, quality, TCP position (m), width (mm), approach
+    angle from straight down (degrees), quaternion xyzw."""
+    header = f"{'#':>3} {'quality':>7} {'x':>8} {'y':>8} {'z':>8} {'width mm':>8} {'from down':>9}  quaternion xyzw"
+    lines = [header]
+    for i, g in enumerate(response.grasps):
+        angle = float(np.degrees(np.arccos(np.clip(-g.approach()[2], -1.0, 1.0))))
+        q = " ".join(f"{v:+.4f}" for v in g.quaternion_xyzw)
+        x, y, z = g.position
+        lines.append(f"{i:>3} {g.quality:>7.3f} {x:>8.4f} {y:>8.4f} {z:>8.4f} {g.width * 1e3:>8.1f} {angle:>8.1f}°  {q}")
+    if not response.grasps:
+        lines.append("(no grasps)")
+    return "\n".join(lines)
+
+
+def _detect(client: OrbitGraspClient, args: argparse.Namespace) -> None:
+    cloud = read_cloud(args.cloud)
+    if len(cloud.points) == 0:
+        raise ValueError(f"{args.cloud}: no valid points")
+    response = client.detect(
+        cloud.points,
+        normals=cloud.normals,
+        wire_format=args.wire_format,
+        camera_position=args.camera,
+        num_centers=args.num_centers,
+        min_quality=args.min_quality,
+        top_k=args.top,
+        table_height=args.table_height,
+    )
+    text = response.model_dump_json(indent=2)
+    if args.json_out == "-":
+        print(text)
+        return
+    if args.json_out is not None:
+        try:
+            with open(args.json_out, "w") as f:
+                f.write(text + "\n")
+        except OSError as e:
+            raise ValueError(f"{args.json_out}: cannot write: {e.strerror or e}") from e
+    model = response.model
+    print(f"{len(cloud.points)} points, model {model.get('name')} {model.get('version')}"
+          f"{'' if model.get('trained', True) else ' (untrained placeholder)'}, "
+          f"{sum(response.timing.values()):.3f} s on the service")
+    print(format_table(response))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        with OrbitGraspClient(base_url=args.url, token=args.token, timeout=args.timeout,
+                              max_retries=args.retries) as client:
             if args.command == "health":
-                print(json.dumps({"health": client.health(), "model": client.model_info()}, indent=2))
-    except APIError as e:
-        print(f"error: {e}", file=sys.stderr)
+                status = {"health": client.health(), "ready": client.ready(), "model": client.model_info()}
+                print(json.dumps(status, indent=2))
+            else:
+                _detect(client, args)
+    except (APIError, ValueError) as e:
+        message = " ".join(str(e).split())  # one line
+        print(f"orbitgrasp-client: error: {message}", file=sys.stderr)
         return 1
     return 0
 
