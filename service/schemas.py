@@ -123,7 +123,7 @@ class GraspOptions(_Strict):
     table_collision: bool = Field(
         True, description="keep finger boxes above the table (given or fitted) by backing grasps off"
     )
-    collision_check: bool = Field(False, description="drop grasps whose hand or fingers meet the observed cloud")
+    collision_check: bool = Field(True, description="drop grasps whose hand or fingers meet the observed cloud")
     target: TargetOptions | None = Field(None, description="grasps on this object only (k = 1)")
     gripper: GripperOptions | None = Field(None, description="gripper geometry (default: Franka Panda)")
     return_coefficients: bool = Field(False, description="include per-point SH coefficients")

@@ -180,7 +180,8 @@ class ModelPlanner:
         detector: the detector to use; default: :func:`orbitgrasp.model.default.load_detector`
             with ``weights`` (default: the bundled model) on ``device``.
         config: detection thresholds (default :class:`DetectionConfig`: quality >= 0.5,
-            ranked by quality; ``rank_by="height"`` is the reference benchmark policy).
+            hands meeting the observed cloud dropped, ranked by quality;
+            ``rank_by="height"`` is the reference benchmark policy).
             Its ``table_height`` is replaced by the one passed to :meth:`plan`.
         num_centers: k neighbourhood centres.
         device: where a loaded network runs.
@@ -262,8 +263,9 @@ class HttpPlanner:
         token: bearer token (default ``$ORBITGRASP_TOKEN``).
         config: detection thresholds, as for :class:`ModelPlanner`. The service exposes
             ``orbit_samples``, ``min_quality``, ``top_k`` (``None`` is sent as the
-            service's maximum, 1000) and ``table_height``; any other field must keep its
-            default (``ValueError`` otherwise), except ``rank_by="height"``, which is
+            service's maximum, 1000), ``table_height`` and the collision check (on with
+            the default thresholds, or off: ``collision=None``); any other field must keep
+            its default (``ValueError`` otherwise), except ``rank_by="height"``, which is
             applied here by re-sorting the returned grasps by TCP height (the service
             suppressed near-duplicates in quality order, so the set can differ slightly
             from :class:`ModelPlanner`'s).
@@ -302,6 +304,8 @@ class HttpPlanner:
                          "nms_rotation_deg", "gripper")
             if getattr(self.config, name) != getattr(default, name)
         ]
+        if self.config.collision not in (None, default.collision):
+            unsupported.append("collision thresholds")
         if unsupported:
             raise ValueError(f"the service does not expose {', '.join(unsupported)}")
         if not 1 <= num_centers <= _MAX_CENTERS:
@@ -352,6 +356,7 @@ class HttpPlanner:
                 min_quality=self.config.min_quality,
                 top_k=self.config.top_k or _MAX_TOP_K,
                 table_height=float(table_height),
+                collision_check=self.config.collision is not None,
                 return_point_quality=self.return_point_quality,
                 wire_format=self.wire_format,
             )

@@ -74,7 +74,7 @@ class DetectOptions(TypedDict, total=False):
         max_approach_angle_deg: drop approaches farther than this from straight down.
         table_height: z of the table plane; absent: fitted (else the lowest point).
         table_collision: keep the finger boxes above the table (true).
-        collision_check: drop grasps whose hand or fingers contain observed points (false).
+        collision_check: drop grasps whose hand or fingers contain observed points (true).
         target: ``{"box": {"lower", "upper"}}`` or ``{"indices": [...]}`` (rows of
             ``points``): grasps on that object only.
         gripper: geometry overrides (``max_opening``, ``finger_depth``, ...; Panda default).
