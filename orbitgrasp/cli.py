@@ -51,12 +51,17 @@ def _train(argv: list[str]) -> int:
     return train_main(argv)
 
 
+def _render(argv: list[str]) -> int:
+    return render_main(argv)
+
+
 #: Subcommands that own their whole argument list (their parsers live with their code).
 _DELEGATED = {
     "bench": _bench,
     "benchmark": _benchmark,
     "datagen": _datagen,
     "prepare": _prepare,
+    "render": _render,
     "train": _train,
 }
 
@@ -73,12 +78,15 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--device", choices=["cpu", "cuda"], default=None)
     serve.add_argument("--grpc-port", dest="grpc_port", type=int, default=None,
                        help="also serve gRPC on this port (default: off)")
+    serve.add_argument("--viewer", action="store_true", default=None,
+                       help="serve the interactive 3-D viewer at /viewer (default: off)")
     serve.set_defaults(run=_serve)
 
     sub.add_parser("bench", help="time the network's presets (orbitgrasp bench --help for options)")
     sub.add_parser("benchmark", help="clutter-removal benchmark in PyBullet (orbitgrasp benchmark --help)")
     sub.add_parser("datagen", help="label training grasps in simulation (orbitgrasp datagen --help)")
     sub.add_parser("prepare", help="rebuild the clouds of datagen shards into a training bundle")
+    sub.add_parser("render", help="draw grasps, a point's quality sphere or a benchmark as PNG")
     sub.add_parser("train", help="train the network on a bundle (orbitgrasp train --help)")
     return parser
 
@@ -89,3 +97,168 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(_DELEGATED[argv[0]](argv[1:]) or 0)
     args = build_parser().parse_args(argv)
     return int(args.run(args) or 0)
+
+
+# --------------------------------------------------------------------------- render
+# ``orbitgrasp render grasps|sphere|benchmark``: pictures from orbitgrasp.model.render and
+# orbitgrasp.simulator.figures (matplotlib; imported when a subcommand runs).
+
+
+def _vec3(text: str) -> tuple[float, float, float]:
+    parts = text.split(",")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        return (float(parts[0]), float(parts[1]), float(parts[2]))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected x,y,z, got {text!r}") from None
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def read_cloud(path: Path):
+    """``(N, 3)`` float32 points of a ``.npy`` ``(N, >=3)``, an ``.npz`` (array ``points``, or
+    its only array) or a ``.ply`` whose first element is ``vertex`` with scalar ``x y z``
+    (ascii or binary); nothing is unpickled."""
+    import numpy as np
+
+    suffix = path.suffix.lower()
+    if suffix in (".npy", ".npz"):
+        data = np.load(path, allow_pickle=False)
+        if suffix == ".npz":
+            with data:
+                names = data.files
+                if "points" not in names and len(names) != 1:
+                    raise ValueError(f"{path}: expected an array 'points' or a single array, found {names}")
+                data = data["points" if "points" in names else names[0]]
+    elif suffix == ".ply":
+        raw = path.read_bytes()
+        end = raw.find(b"end_header")
+        if not raw.startswith(b"ply") or end < 0:
+            raise ValueError(f"{path}: not a PLY file")
+        header = raw[:end].decode("ascii", "replace").splitlines()
+        body = raw[raw.index(b"\n", end) + 1:]
+        fmt = next((line.split()[1] for line in header if line.startswith("format")), "")
+        elements = [line.split() for line in header if line.startswith(("element", "property"))]
+        if not elements or elements[0][:2] != ["element", "vertex"]:
+            raise ValueError(f"{path}: the first PLY element must be 'vertex'")
+        count, props = int(elements[0][2]), []
+        for item in elements[1:]:
+            if item[0] == "element":
+                break
+            if item[1] == "list" or item[1] not in _PLY_TYPES:
+                raise ValueError(f"{path}: unsupported vertex property {' '.join(item)}")
+            props.append((item[2], _PLY_TYPES[item[1]]))
+        if fmt == "ascii":
+            rows = body.decode("ascii").split("\n")[:count]
+            table = np.array([row.split()[: len(props)] for row in rows], dtype=np.float64)
+            data = table[:, [[name for name, _ in props].index(c) for c in "xyz"]]
+        elif fmt in ("binary_little_endian", "binary_big_endian"):
+            order = "<" if fmt == "binary_little_endian" else ">"
+            dtype = np.dtype([(name, order + t) for name, t in props])
+            table = np.frombuffer(body, dtype=dtype, count=count)
+            data = np.stack([table[c] for c in "xyz"], axis=1)
+        else:
+            raise ValueError(f"{path}: unsupported PLY format {fmt!r}")
+    else:
+        raise ValueError(f"{path}: expected a .npy, .npz or .ply file")
+    data = np.asarray(data)
+    if data.ndim != 2 or data.shape[1] < 3 or data.dtype.kind not in "fiu":
+        raise ValueError(f"{path}: expected numeric points of shape (N, 3), got {data.dtype} {data.shape}")
+    return np.ascontiguousarray(data[:, :3], dtype=np.float32)
+
+
+def _detect(args: argparse.Namespace, **kwargs):
+    from orbitgrasp.model.default import load_detector
+    from orbitgrasp.model.detection import DetectionConfig
+    from orbitgrasp.model.table import TableFitConfig
+
+    points = read_cloud(args.cloud)
+    detector, card = load_detector(args.model)
+    config = DetectionConfig(top_k=getattr(args, "top", None), table_fit=TableFitConfig())
+    det = detector.detect(points, camera_position=args.camera, config=config, **kwargs)
+    model = card["name"] + ("" if card["trained"] else " (untrained)")
+    return points, det, model
+
+
+def _render_grasps(args: argparse.Namespace) -> int:
+    from orbitgrasp.model.render import render_grasps
+
+    _, det, model = _detect(args)
+    render_grasps(det.points, det.grasps, camera=args.camera, title=f"{args.cloud.name}: {model}", out=args.out)
+    print(f"wrote {args.out}: {len(det.grasps)} grasps on {len(det.points)} points, model {model}")
+    return 0
+
+
+def _render_sphere(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from orbitgrasp.model.render import render_quality_sphere
+
+    points = read_cloud(args.cloud)
+    if args.point is not None and not 0 <= args.point < len(points):
+        raise SystemExit(f"--point must index the cloud's {len(points)} points, got {args.point}")
+    centers = None if args.point is None else points[args.point][None].astype(np.float64)
+    _, det, model = _detect(args, return_coefficients=True, centers=centers)
+    predicted = np.flatnonzero(np.isfinite(det.coefficients).all(axis=1))
+    if not len(predicted):
+        raise SystemExit("no point of the cloud got a prediction")
+    if args.point is not None:
+        row = int(predicted[np.argmin(np.linalg.norm(det.points[predicted] - points[args.point], axis=1))])
+    else:
+        row = int(det.grasps.scene_index[0]) if len(det.grasps) else int(predicted[0])
+    chosen = np.flatnonzero(det.grasps.scene_index == row)
+    approach = det.grasps.rotations[chosen[0]][:, 2] if len(chosen) else None
+    where = "best grasp's contact" if args.point is None else f"input point {args.point}"
+    title = (f"{args.cloud.name}: {where}, preprocessed point {row} "
+             f"({'detected grasp' if len(chosen) else 'no grasp kept; best on the orbit'}); {model}")
+    render_quality_sphere(det.coefficients[row], det.normals[row], approach=approach, title=title, out=args.out)
+    print(f"wrote {args.out}: point {row} of {len(det.points)} preprocessed points")
+    return 0
+
+
+def _render_benchmark(args: argparse.Namespace) -> int:
+    from orbitgrasp.simulator.figures import benchmark_figure
+
+    benchmark_figure(args.run_dir, out=args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def render_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="orbitgrasp render", description="Pictures of grasps as PNG.")
+    sub = parser.add_subparsers(dest="what", required=True, metavar="WHAT")
+
+    def cloud_command(name: str, help_text: str) -> argparse.ArgumentParser:
+        p = sub.add_parser(name, help=help_text)
+        p.add_argument("cloud", type=Path, help="point cloud: .npy / .npz (N x 3, z-up, metres) or .ply")
+        p.add_argument("--out", type=Path, required=True, help="PNG to write")
+        p.add_argument("--model", type=Path, default=None, help="weights (.safetensors); default: the bundled model")
+        p.add_argument("--camera", type=_vec3, default=None, metavar="X,Y,Z",
+                       help="camera position: orients the normals and sets the view")
+        return p
+
+    grasps = cloud_command("grasps", "the cloud with its best grasps, coloured by quality")
+    grasps.add_argument("--top", type=int, default=20, help="draw at most this many grasps (default 20)")
+    grasps.set_defaults(run=_render_grasps)
+    sphere = cloud_command("sphere", "one point's quality on S^2 with its orbit and the chosen approach")
+    sphere.add_argument("--point", type=int, default=None, metavar="INDEX",
+                        help="row of the input cloud (default: the best grasp's contact)")
+    sphere.set_defaults(run=_render_sphere)
+    bench = sub.add_parser("benchmark", help="GSR/DR per run and outcomes of a benchmark folder")
+    bench.add_argument("run_dir", type=Path, help="an 'orbitgrasp benchmark --out' folder")
+    bench.add_argument("--out", type=Path, required=True, help="PNG to write")
+    bench.set_defaults(run=_render_benchmark)
+    return parser
+
+
+def render_main(argv: Sequence[str] | None = None) -> int:
+    parser = render_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args) or 0)
+    except (OSError, ValueError) as exc:
+        parser.exit(2, f"orbitgrasp render: error: {exc}\n")

@@ -145,6 +145,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(health.protected)
     app.include_router(grasps.router)
+    if settings.viewer:
+        from .routes import viewer
+
+        viewer.install(app)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,

@@ -29,6 +29,7 @@ class Settings(BaseSettings):
     device: Literal["cpu", "cuda"] = "cpu"
     torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads (None: torch's default)")
     warm_up: bool = Field(True, description="one detection on a synthetic scene before /readyz says ready")
+    viewer: bool = Field(False, description="serve the interactive 3-D viewer at /viewer (keep off in production)")
 
     # --- logs
     log_level: Literal["debug", "info", "warning", "error"] = "info"

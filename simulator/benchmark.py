@@ -28,8 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
+from orbitgrasp.model.detection import Grasps
+
 from .bullet import World
-from .camera import multi_view, observe, random_view
+from .camera import Observation, multi_view, observe, random_view
 from .execution import ExecutionConfig, GraspOutcome, execute_grasp
 from .hand import Hand, resolve_hand_urdf
 from .objects import ObjectSet, resolve
@@ -66,6 +68,7 @@ class BenchmarkConfig:
     noise_std: float = 0.0005
     camera: str = "orbitgrasp"  # "orbitgrasp" or "edgegrasp" single-view distribution
     gui: bool = False  # show the PyBullet GUI (one run at a time)
+    save_images: bool = False  # draw each attempt into <out>/images (figures.save_attempt_image)
     execution: ExecutionConfig = field(default_factory=ExecutionConfig)
 
     def __post_init__(self) -> None:
@@ -187,17 +190,37 @@ def run_one(
     run: int,
     *,
     on_round: Callable[[RoundRecord], None] | None = None,
+    image_dir: Path | None = None,
 ) -> RunResult:
-    """All rounds of one run, in one PyBullet world."""
+    """All rounds of one run, in one PyBullet world.
+
+    With ``image_dir``, each attempt is drawn there (:func:`~.figures.save_attempt_image`);
+    drawing draws no random numbers and its time is left out of the round's seconds.
+    """
     rng = np.random.default_rng([config.seed, run])
     object_set: ObjectSet = resolve(config.objects, config.scene, "test")
     hand_urdf = resolve_hand_urdf(config.hand, config.objects)
     objects_root = Path(config.objects) if config.objects is not None else None
     rounds: list[RoundRecord] = []
     attempts: list[AttemptRecord] = []
+    drawing_s = 0.0  # seconds spent drawing images in the current round
+
+    def draw(rnd: int, attempt: int, obs: Observation, grasps: Grasps | None, outcome: str) -> None:
+        nonlocal drawing_s
+        if image_dir is None:
+            return
+        from .figures import save_attempt_image
+
+        t = time.perf_counter()
+        view = obs.camera_positions[0] if len(obs.camera_positions) else None
+        save_attempt_image(image_dir, rnd, attempt, obs.points, grasps, outcome, camera=view,
+                           title=f"{config.scene}/{config.view}, run {run}, ")
+        drawing_s += time.perf_counter() - t
+
     with World(gui=config.gui) as world:
         for rnd in range(config.rounds):
             t_round = time.perf_counter()
+            drawing_s = 0.0
             world.reset()
             scene = Scene(world, objects_root)
             scene.setup_table()
@@ -227,6 +250,7 @@ def run_one(
                         AttemptRecord(run, rnd, n_attempts, "no_grasp", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, "", 0,
                                       len(obs.points), t1 - t0, t2 - t1, 0.0)
                     )
+                    draw(rnd, n_attempts, obs, None, "no_grasp")
                     end = "no_grasp"
                     break
                 best = grasps.take(np.array([0]))
@@ -252,22 +276,24 @@ def run_one(
                         float(best.widths[0]), name, len(grasps), len(obs.points), t1 - t0, t2 - t1, t3 - t2,
                     )
                 )
+                draw(rnd, n_attempts - 1, obs, grasps, outcome.outcome.value)
             else:
                 end = "cleared"
-            record = RoundRecord(run, rnd, placed, removed, n_attempts, successes, end, time.perf_counter() - t_round)
+            seconds = time.perf_counter() - t_round - drawing_s
+            record = RoundRecord(run, rnd, placed, removed, n_attempts, successes, end, seconds)
             rounds.append(record)
             if on_round is not None:
                 on_round(record)
     return RunResult(run, rounds, attempts)
 
 
-def _worker(args: tuple[BenchmarkConfig, str, int, mp.Queue[RoundRecord]]) -> RunResult:
-    config, planner_spec, run, queue = args
+def _worker(args: tuple[BenchmarkConfig, str, int, mp.Queue[RoundRecord], Path | None]) -> RunResult:
+    config, planner_spec, run, queue, image_dir = args
     import torch
 
     torch.set_num_threads(1)
     planner = make_planner(planner_spec)
-    return run_one(config, planner, run, on_round=queue.put)
+    return run_one(config, planner, run, on_round=queue.put, image_dir=image_dir)
 
 
 def _write_csv(path: Path, rows: list) -> None:
@@ -314,8 +340,18 @@ def run_benchmark(
     :func:`~.planners.make_planner`), write ``summary.json``, ``rounds.csv`` and
     ``grasps.csv`` (and ``config.json``) under ``out``, and return the summary.
 
-    ``workers > 1`` runs runs in parallel processes (one planner each).
+    ``workers > 1`` runs runs in parallel processes (one planner each). With
+    ``config.save_images``, each attempt is drawn into ``out/images/`` (with several runs,
+    ``out/images/run{k:02d}/``) as ``round{r:04d}_attempt{a:02d}.png``.
     """
+    if config.save_images and out is None:
+        raise ValueError("save_images needs an output folder (out)")
+
+    def image_dir(run: int) -> Path | None:
+        if not config.save_images or out is None:
+            return None
+        return out / "images" / (f"run{run:02d}" if config.runs > 1 else "")
+
     total = config.rounds * config.runs
     import contextlib
 
@@ -324,13 +360,15 @@ def run_benchmark(
     try:
         if workers <= 1 or config.runs == 1:
             p = make_planner(planner)
-            results = [run_one(config, p, run, on_round=update) for run in range(config.runs)]
+            results = [run_one(config, p, run, on_round=update, image_dir=image_dir(run)) for run in range(config.runs)]
         else:
             ctx = mp.get_context("spawn")
             with ctx.Manager() as manager:
                 queue = manager.Queue()
                 with ctx.Pool(min(workers, config.runs)) as pool:
-                    pending = pool.map_async(_worker, [(config, planner, run, queue) for run in range(config.runs)])
+                    pending = pool.map_async(
+                        _worker, [(config, planner, run, queue, image_dir(run)) for run in range(config.runs)]
+                    )
                     done = 0
                     while done < total:
                         with contextlib.suppress(Exception):

@@ -38,12 +38,17 @@ def benchmark_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="parallel processes over runs")
     p.add_argument("--gui", action="store_true", help="watch in the PyBullet GUI (needs a display)")
     p.add_argument("--out", type=Path, default=None, help="folder for summary.json, rounds.csv, grasps.csv")
+    p.add_argument("--save-images", action="store_true",
+                   help="also draw each attempt into <out>/images/ (off by default; needs --out)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
 
 def benchmark_main(argv: Sequence[str] | None = None) -> int:
-    args = benchmark_parser().parse_args(argv)
+    parser = benchmark_parser()
+    args = parser.parse_args(argv)
+    if args.save_images and args.out is None:
+        parser.error("--save-images needs --out")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     from .benchmark import BenchmarkConfig, run_benchmark
 
@@ -58,6 +63,7 @@ def benchmark_main(argv: Sequence[str] | None = None) -> int:
         noise_std=args.noise,
         camera=args.camera,
         gui=args.gui,
+        save_images=args.save_images,
     )
     summary = run_benchmark(config, args.planner, out=args.out, workers=args.workers, progress=not args.no_progress)
     print(

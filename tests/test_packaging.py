@@ -55,3 +55,16 @@ def test_client_imports_without_torch():
     assert out.returncode == 0, out.stderr
     deps = importlib.metadata.requires("orbitgrasp-client")
     assert sorted(d.split(">")[0].split("=")[0] for d in deps) == ["httpx", "numpy", "pydantic"]
+
+
+def test_package_data_covers_the_viewer():
+    """Non-editable installs (wheels, Docker images) carry every file the viewer serves."""
+    import fnmatch
+
+    data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    for package, folder, sub in (("orbitgrasp.service", "service", "viewer"),):
+        files = [p.relative_to(ROOT / folder).as_posix() for p in (ROOT / folder / sub).rglob("*") if p.is_file()]
+        files = [f for f in files if "__pycache__" not in f and not f.endswith(".py")]
+        assert files, f"nothing under {folder}/{sub}"
+        missing = [f for f in files if not any(fnmatch.fnmatch(f, g) for g in data[package])]
+        assert not missing, f"not in [tool.setuptools.package-data] {package}: {missing}"
