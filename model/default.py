@@ -1,73 +1,66 @@
 """The bundled default model: what the service and the benchmark load unless told otherwise.
 
-Until trained weights are shipped at :data:`DEFAULT_WEIGHTS`, the default is a clearly
-labelled **untrained placeholder**: the default preset's network with weights drawn from a
-fixed seed (so every process serves the same placeholder), whose predictions mean nothing.
+The weights are :data:`DEFAULT_WEIGHTS` (safetensors) and their model card is
+:data:`DEFAULT_CARD` (JSON: preset, data, training, validation, benchmark results,
+equivariance error, and the weights' SHA-256). Loading the default checks the file
+against the card's checksum, so a damaged or replaced file is refused rather than served
+under the card's name.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
-import torch
-
-from .config import DEFAULT_PRESET, config_to_dict, get_preset
+from .config import config_to_dict
 from .detection import Detector
-from .network import GraspQualityNet
+from .weights import WeightsError, load_weights, sha256_file
 
-__all__ = ["DEFAULT_WEIGHTS", "PLACEHOLDER_SEED", "load_detector"]
+__all__ = ["DEFAULT_CARD", "DEFAULT_WEIGHTS", "default_card", "load_detector"]
 
-#: Where the shipped, trained default weights live (absent until one is trained).
+#: The shipped, trained default weights.
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "default.safetensors"
-#: Seed of the untrained placeholder's initial weights.
-PLACEHOLDER_SEED = 0
+#: Their model card.
+DEFAULT_CARD = Path(__file__).parent / "weights" / "default.json"
 
 
-def _placeholder() -> tuple[GraspQualityNet, dict[str, Any]]:
-    config = get_preset(DEFAULT_PRESET)
-    state = torch.random.get_rng_state()
-    try:
-        torch.manual_seed(PLACEHOLDER_SEED)
-        network = GraspQualityNet(config)
-    finally:
-        torch.random.set_rng_state(state)
-    card = {
-        "name": "untrained-placeholder",
-        "version": "0",
-        "trained": False,
-        "preset": DEFAULT_PRESET,
-        "parameters": network.num_parameters(),
-        "config": config_to_dict(config),
-        "sha256": None,
-        "note": f"No trained weights are bundled yet: random initial weights (seed {PLACEHOLDER_SEED}); "
-        "predictions are not meaningful.",
-    }
-    return network, card
+def default_card() -> dict[str, Any]:
+    """The bundled model's card (:data:`DEFAULT_CARD`), as stored."""
+    return json.loads(DEFAULT_CARD.read_text())
 
 
 def load_detector(path: Path | None = None, *, device: str = "cpu") -> tuple[Detector, dict[str, Any]]:
     """The detector for the weights at ``path`` (default: the bundled model) and its model card.
 
-    Raises:
-        FileNotFoundError: ``path`` is given and does not exist.
-    """
-    if path is None and not DEFAULT_WEIGHTS.exists():
-        network, card = _placeholder()
-    else:
-        from .weights import load_weights, sha256_file
+    The card has at least ``name``, ``version``, ``trained``, ``parameters``, ``config``
+    and ``sha256``. For the bundled model it is :data:`DEFAULT_CARD`; for other files it
+    is built from the file's metadata (``metadata`` holds all of it).
 
-        path = Path(path or DEFAULT_WEIGHTS)
-        if not path.exists():
-            raise FileNotFoundError(f"model weights not found: {path}")
-        network, metadata = load_weights(path)
+    Raises:
+        FileNotFoundError: the weights do not exist.
+        WeightsError: the bundled weights do not match their card's checksum, or the
+            file is not an OrbitGrasp network.
+    """
+    bundled = path is None
+    path = Path(path) if path is not None else DEFAULT_WEIGHTS
+    if not path.exists():
+        raise FileNotFoundError(f"model weights not found: {path}")
+    digest = sha256_file(path)
+    if bundled:
+        card = default_card()
+        if card.get("sha256") != digest:
+            raise WeightsError(
+                f"{path} does not match its model card {DEFAULT_CARD.name} "
+                f"(sha256 {digest}, the card says {card.get('sha256')})"
+            )
+    network, metadata = load_weights(path)
+    if not bundled:
         card = {
             "name": metadata.get("name", path.stem),
             "version": metadata.get("version", "unknown"),
             "trained": True,
-            "parameters": network.num_parameters(),
-            "config": config_to_dict(network.config),
-            "sha256": sha256_file(path),
             "metadata": metadata,
         }
+    card = {**card, "parameters": network.num_parameters(), "config": config_to_dict(network.config), "sha256": digest}
     return Detector(network, device=device), card

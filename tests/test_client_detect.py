@@ -58,7 +58,7 @@ def test_detect_returns_typed_grasps(client, cloud):
     assert predicted.any() and (~predicted).any()  # only points in the inner balls
     assert np.array_equal(predicted, ~np.isnan(coeffs).any(axis=1))
     assert set(out.timing) == {"preprocess", "inference", "postprocess"}
-    assert out.model["trained"] is False
+    assert out.model["trained"] is True
 
 
 def test_optional_outputs_are_absent_unless_asked(client, cloud):

@@ -2,8 +2,8 @@
 a simulated scene's depth image -> cloud -> grasps -> waypoints -> executed in PyBullet;
 the CLI and the UR5 example against the same server.
 
-The bundled model is an untrained placeholder, so these check that the pipeline runs and
-that a grasp is executed with a recorded outcome, not that it succeeds.
+These check that the pipeline runs and that a grasp is executed with a recorded outcome,
+not that it succeeds (the model's success rate is the benchmark's business).
 """
 
 from __future__ import annotations
@@ -85,7 +85,7 @@ def test_depth_image_to_grasp_executed_in_pybullet(client, sim_scene):
         top_k=5,
     )  # 20k points: the binary body, with the options in the query
     assert 1 <= len(response.grasps) <= 5 and response.table["source"] == "given"
-    assert response.model["trained"] is False
+    assert response.model["trained"] is True
     grasp = to_base_frame(response.grasps[0], np.eye(4))  # world = robot base in the simulator
     t_grasp = grasp.pose_matrix()
     assert WORKSPACE.contains(t_grasp[None, :3, 3].astype(np.float32))[0]

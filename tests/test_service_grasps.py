@@ -28,8 +28,12 @@ def post(url: str, body, **kwargs) -> httpx.Response:
 
 def test_grasps_for_a_scene_cloud(server_url, cloud):
     points, camera = cloud
+    # The answer's format is under test: without the hand check (on by default), which on
+    # this cloud drops every grasp of the 7 cm sphere the model ranks first (the palm
+    # meets its top), so that there are grasps to look at.
     body = {"points": points.tolist(), "camera_position": camera.tolist(), "num_centers": 4,
-            "min_quality": 0.0, "top_k": 5, "table_height": 0.05, "return_point_quality": True}
+            "min_quality": 0.0, "top_k": 5, "table_height": 0.05, "return_point_quality": True,
+            "collision_check": False}
     r = post(server_url, body, headers={"x-request-id": "scene-1"})
     assert r.status_code == 200, r.text
     out = r.json()
@@ -47,7 +51,7 @@ def test_grasps_for_a_scene_cloud(server_url, cloud):
     assert out["server_timing"]["batch_requests"] >= 1 and out["server_timing"]["batch_neighbourhoods"] >= 4
     assert out["server_timing"]["total"] >= out["timing"]["inference"]
     assert out["table"] == {"height": 0.05, "source": "given"}
-    assert out["model"]["trained"] is False  # the untrained placeholder says so
+    assert out["model"]["trained"] is True  # the bundled model is a trained one
     assert len(out["point_quality"]) == len(out["cloud_points"])
     assert out["request_id"] == "scene-1" == r.headers["x-request-id"]
     assert "inference;dur=" in r.headers["server-timing"]

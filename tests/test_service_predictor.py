@@ -104,7 +104,7 @@ def test_concurrent_clients_get_the_answers_they_get_alone(server, clouds):
 
 def test_grpc_answers_like_http(server, clouds):
     url, target = server
-    for points, camera in clouds:  # the first cloud the placeholder finds grasps on
+    for points, camera in clouds:  # the first cloud the model finds grasps on
         http = detect_http(url, points, camera, return_point_quality="true")
         if http["grasps"]:
             break

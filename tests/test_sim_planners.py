@@ -256,7 +256,7 @@ def test_http_planner_matches_model_planner(server_url, scene_cloud):
     assert np.array_equal(b.scene_index, a.scene_index)
     assert remote.info["cloud_points"] == local.info["cloud_points"] == len(remote.info["cloud"])
     assert {"preprocess", "inference", "request", "total"} <= set(remote.timing)
-    assert remote.info["model"]["trained"] is False
+    assert remote.info["model"]["trained"] is True
 
 
 def test_both_model_planners_find_nothing_on_an_empty_table(server_url):

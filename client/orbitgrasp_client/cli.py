@@ -105,7 +105,7 @@ def _detect(client: OrbitGraspClient, args: argparse.Namespace) -> None:
             raise ValueError(f"{args.json_out}: cannot write: {e.strerror or e}") from e
     model = response.model
     print(f"{len(cloud.points)} points, model {model.get('name')} {model.get('version')}"
-          f"{'' if model.get('trained', True) else ' (untrained placeholder)'}, "
+          f"{'' if model.get('trained', True) else ' (untrained)'}, "
           f"{sum(response.timing.values()):.3f} s on the service")
     print(format_table(response))
 

@@ -1,0 +1,64 @@
+"""The shipped default model: its card, its checksum, its equivariance, and a refusal of a damaged file."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+import torch
+
+from orbitgrasp.model import default
+from orbitgrasp.model.benchmarks.network import synthetic_neighbourhoods
+from orbitgrasp.model.config import get_preset
+from orbitgrasp.model.orbit import orbit_directions, orbit_logits
+from orbitgrasp.model.testing import INVARIANT, POINTS, VECTORS, assert_equivariant, sh_rep
+from orbitgrasp.model.weights import WeightsError, sha256_file
+
+
+def test_card_matches_the_weights():
+    card = default.default_card()
+    assert card["trained"] is True
+    assert card["sha256"] == sha256_file(default.DEFAULT_WEIGHTS)
+    for key in ("name", "version", "preset", "data", "training", "validation", "equivariance"):
+        assert card[key], key
+    assert default.DEFAULT_WEIGHTS.stat().st_size <= 30 * 1024 * 1024
+
+
+def test_load_detector_serves_the_card():
+    detector, card = default.load_detector()
+    stored = default.default_card()
+    assert card["name"] == stored["name"] and card["version"] == stored["version"]
+    assert card["trained"] is True and card["sha256"] == stored["sha256"]
+    assert card["config"] == stored["config"]
+    assert detector.network.config == get_preset(stored["preset"])
+    assert card["parameters"] == stored["parameters"] == detector.network.num_parameters()
+
+
+def test_a_damaged_file_is_refused(tmp_path, monkeypatch):
+    damaged = tmp_path / "default.safetensors"
+    shutil.copyfile(default.DEFAULT_WEIGHTS, damaged)
+    raw = bytearray(damaged.read_bytes())
+    raw[-1] ^= 0x01  # one bit of one weight
+    damaged.write_bytes(bytes(raw))
+    monkeypatch.setattr(default, "DEFAULT_WEIGHTS", damaged)
+    with pytest.raises(WeightsError, match="does not match its model card"):
+        default.load_detector()
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_trained_weights_are_equivariant_on_a_real_neighbourhood(dtype):
+    """Coefficients rotate by Wigner D and orbit qualities stay the same, with the trained weights."""
+    detector, _ = default.load_detector()
+    net = detector.network.to(dtype).eval()
+    p, n, _ = synthetic_neighbourhoods(1, 400)
+    with torch.no_grad():
+        err = assert_equivariant(
+            lambda p, n: net(p, n), [(p, POINTS), (n, VECTORS)], sh_rep(net.config.lmax),
+            dtype=dtype, translate=dtype == torch.float64, trials=2,
+        )
+        a = orbit_directions(n.to(dtype), 36)
+        assert_equivariant(
+            lambda p, n, a: orbit_logits(net(p, n), a), [(p, POINTS), (n, VECTORS), (a, VECTORS)],
+            INVARIANT, dtype=dtype, translate=dtype == torch.float64, trials=1,
+        )
+    assert err < (1e-9 if dtype == torch.float64 else 1e-4)
