@@ -5,10 +5,16 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 __all__ = ["benchmark_main", "benchmark_parser", "datagen_main", "datagen_parser", "prepare_main"]
+
+
+def _raise_interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 def _scene_arguments(p: argparse.ArgumentParser, split: str) -> None:
@@ -114,8 +120,15 @@ def datagen_main(argv: Sequence[str] | None = None) -> int:
         points_per_object=args.points_per_object,
         orientations=args.orientations,
     )
-    m = run_datagen(config, args.out, workers=args.workers, ray_address=args.ray,
-                    progress=not args.no_progress, max_shards=args.max_shards)
+    # SIGTERM (kill, a scheduler's stop) unwinds like Ctrl-C: the workers are stopped and
+    # the manifest lists the finished shards; a rerun of the command goes on from there.
+    signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        m = run_datagen(config, args.out, workers=args.workers, ray_address=args.ray,
+                        progress=not args.no_progress, max_shards=args.max_shards)
+    except KeyboardInterrupt:
+        print(f"interrupted: finished shards are kept in {args.out}; rerun the command to go on", file=sys.stderr)
+        return 130
     for setting, v in m["settings"].items():
         print(
             f"{setting}: {v['scenes']} scenes, {v['labels']} labels, positive rate {v['positive_rate']:.3f}, "

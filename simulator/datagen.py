@@ -436,12 +436,17 @@ def run_datagen(
                 bar.set_postfix(labels=labels, positive=f"{pos / max(1, labels):.3f}")
                 bar.update(1)
     finally:
+        # Also when interrupted (SIGINT, or SIGTERM through the CLI): closing the task
+        # generator terminates the worker pool, and the manifest lists the finished shards.
+        close = getattr(tasks, "close", None)
+        if close is not None:
+            close()
         if bar is not None:
             bar.close()
-    manifest = _manifest(config, stats)
-    tmp = out / "manifest.json.tmp"
-    tmp.write_text(json.dumps(manifest, indent=2) + "\n")
-    os.replace(tmp, out / "manifest.json")
+        manifest = _manifest(config, stats)
+        tmp = out / "manifest.json.tmp"
+        tmp.write_text(json.dumps(manifest, indent=2) + "\n")
+        os.replace(tmp, out / "manifest.json")
     return manifest
 
 

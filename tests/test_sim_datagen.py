@@ -189,3 +189,43 @@ def test_prepared_bundle_rebuilds_every_cloud_from_its_spec(tmp_path: Path) -> N
     contacts = np.concatenate([back.cloud(s)[0][back.grasp_row[back.grasp_scene == s]] for s in range(2)])
     np.testing.assert_allclose(contacts, recs.point, atol=1e-6)
     assert bundle.num_scenes == back.num_scenes
+
+
+def _alive(pid: int) -> bool:
+    """Whether ``pid`` runs (a zombie, dead but not reaped, counts as gone)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return "State:\tZ" not in status
+
+
+def test_sigterm_stops_the_workers_and_keeps_a_manifest(tmp_path: Path) -> None:
+    out = tmp_path / "job"
+    cmd = [str(Path(sys.executable).parent / "orbitgrasp"), "datagen", "--scene", "packed", "--scenes", "6",
+           "--scenes-per-shard", "1", "--points-per-object", "3", "--orientations", "6", "--seed", "7",
+           "--workers", "2", "--no-progress", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 180
+        while not list(out.glob("shard-*.npz")):
+            assert proc.poll() is None, "datagen exited before writing a shard"
+            assert time.monotonic() < deadline, "no shard after 180 s"
+            time.sleep(0.05)
+        children = [int(p) for p in Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text().split()]
+        assert children, "no worker processes"
+        proc.send_signal(signal.SIGTERM)  # the parent only, as `kill PID` does
+        rc = proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert rc == 130, proc.stderr.read().decode()
+    deadline = time.monotonic() + 30
+    while any(_alive(c) for c in children) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(c) for c in children), "workers outlived the job"
+    manifest = json.loads((out / "manifest.json").read_text())
+    done = sorted(p.name for p in out.glob("shard-*.npz"))
+    assert manifest["shards"]["files"] == done and manifest["shards"]["total"] == 6
+    assert 1 <= len(done) < 6
