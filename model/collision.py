@@ -12,9 +12,16 @@ The hand is a union of axis-aligned boxes in the hand frame of :mod:`orbitgrasp.
 - the hand body (``palm_size``), from the flange (``tcp_to_hand_origin`` behind the TCP)
   forward.
 
+Every box is swept ``approach_clearance`` back along ``-z``: the hand travels to the grasp
+along its approach from a pre-grasp that far back, and the union of the hand's poses on
+that segment is the boxes extended backwards (a translation along the boxes' own axis).
+
 A grasp collides when more than ``max_points`` cloud points lie inside the (``margin``
-inflated) boxes. Points within ``table_margin`` above a known table are the table, which
-:func:`orbitgrasp.model.orbit.table_backoff` checks exactly, and are ignored here. Only
+inflated) boxes. Points within ``table_margin`` above a known table are the table, and are
+ignored here: :func:`hand_lowest_z` checks the same swept boxes against the table plane
+exactly (:func:`orbitgrasp.model.orbit.table_backoff` only moves the fingers of the grasp
+pose clear; the palm, 20 cm wide, or a pre-grasp below a slightly upward approach can
+still reach into the table). Only
 observed points are obstacles: a finger entering an object through a face no camera saw
 is not detected.
 """
@@ -30,7 +37,7 @@ from scipy.spatial import cKDTree
 from .errors import InvalidInputError
 from .grasp import PANDA, GripperSpec
 
-__all__ = ["CollisionConfig", "hand_boxes", "hand_collision_counts"]
+__all__ = ["CollisionConfig", "hand_boxes", "hand_collision_counts", "hand_lowest_z"]
 
 #: Grasps per chunk of the point-in-box test (bounds the temporaries to tens of MB).
 _CHUNK = 128
@@ -49,6 +56,10 @@ class CollisionConfig:
         max_points: a grasp collides when more points than this lie inside the hand
             (a tolerance for sensor noise).
         table_margin: points less than this above a known table are ignored.
+        approach_clearance: the hand is checked on the whole approach segment, from the
+            grasp back to a pre-grasp this far along ``-z`` (default 5 cm, the benchmark's
+            pre-grasp distance; a robot that approaches from further back may want more).
+            0 checks the grasp pose only.
         max_checks: at most this many candidate orientations, the most probable, are
             checked per cloud; the others are dropped when the check is on.
     """
@@ -58,6 +69,7 @@ class CollisionConfig:
     margin: float = 0.0
     max_points: int = 0
     table_margin: float = 0.004
+    approach_clearance: float = 0.05
     max_checks: int = 1024
 
     def __post_init__(self) -> None:
@@ -65,7 +77,7 @@ class CollisionConfig:
         if len(size) != 3 or not all(math.isfinite(v) and v > 0 for v in size):
             raise InvalidInputError(f"palm_size must be 3 positive lengths, got {self.palm_size}", field="palm_size")
         object.__setattr__(self, "palm_size", size)
-        for name in ("gap_half_width", "margin", "table_margin"):
+        for name in ("gap_half_width", "margin", "table_margin", "approach_clearance"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise InvalidInputError(f"{name} must be finite and >= 0, got {v}", field=name)
@@ -79,7 +91,8 @@ def hand_boxes(gripper: GripperSpec = PANDA, config: CollisionConfig = Collision
     """The hand as boxes in the hand frame: ``(centres (B, 3), half_extents (B, 3))``, metres.
 
     Rows: the two fingers (``+y``, ``-y``), the gap behind the pads, the hand body; every
-    half-extent already includes ``config.margin``.
+    half-extent already includes ``config.margin``, and every box reaches
+    ``config.approach_clearance`` further back along ``-z`` (the approach sweep).
     """
     fx, fy, fz = gripper.finger_box
     half_open, tip = gripper.max_opening / 2.0, gripper.tip_ahead_of_tcp
@@ -103,6 +116,9 @@ def hand_boxes(gripper: GripperSpec = PANDA, config: CollisionConfig = Collision
             [px / 2.0, py / 2.0, pz / 2.0],
         ]
     )
+    sweep = config.approach_clearance
+    centres[:, 2] -= sweep / 2.0
+    halves[:, 2] += sweep / 2.0
     return centres, halves + config.margin
 
 
@@ -155,3 +171,29 @@ def hand_collision_counts(
             inside |= (np.abs(local - c) <= h).all(axis=1)
         counts += np.bincount(owner[inside], minlength=g)
     return counts
+
+
+def hand_lowest_z(
+    positions: np.ndarray,
+    rotations: np.ndarray,
+    *,
+    gripper: GripperSpec = PANDA,
+    config: CollisionConfig = CollisionConfig(),
+) -> np.ndarray:
+    """World z of the lowest point of the hand's boxes (:func:`hand_boxes`) for each grasp.
+
+    Args:
+        positions: ``(G, 3)`` TCPs, world frame, metres.
+        rotations: ``(G, 3, 3)`` hand frames (columns ``x, y, z``).
+
+    Returns:
+        ``(G,)`` metres. The hand, swept over its approach, stays above a table at height
+        ``h`` where this is ``>= h``.
+    """
+    pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    rot = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    centres, halves = hand_boxes(gripper, config)
+    up = rot[:, 2, :]  # (G, 3): world z of each hand axis
+    centre_z = pos[:, 2:3] + up @ centres.T  # (G, B)
+    reach = np.abs(up) @ halves.T  # (G, B): a box's vertical half-extent
+    return (centre_z - reach).min(axis=1)

@@ -36,7 +36,7 @@ from .cloud import (
     build_neighbourhoods,
     preprocess,
 )
-from .collision import CollisionConfig, hand_collision_counts
+from .collision import CollisionConfig, hand_collision_counts, hand_lowest_z
 from .errors import InvalidInputError
 from .grasp import PANDA, GripperSpec
 from .orbit import (
@@ -333,11 +333,12 @@ def cloud_collision_filter(
     *,
     table_height: float | None,
 ) -> tuple[Candidates, int]:
-    """Drop candidate orientations whose hand meets the observed cloud.
+    """Drop candidate orientations whose hand meets the observed cloud or the table.
 
     The ``config.collision.max_checks`` most probable valid orientations at or above
     ``config.min_quality`` are checked with
-    :func:`orbitgrasp.model.collision.hand_collision_counts` (so a point whose best
+    :func:`orbitgrasp.model.collision.hand_collision_counts` and, where ``table_height``
+    is known, :func:`~orbitgrasp.model.collision.hand_lowest_z` (so a point whose best
     orientation collides can still offer its next best); every other orientation is
     dropped, unchecked. Returns the candidates and how many checked ones collided.
     """
@@ -350,15 +351,15 @@ def cloud_collision_filter(
     eligible = eligible[torch.argsort(flat[eligible], descending=True, stable=True)][: collision.max_checks]
     a = cand.logits.shape[1]
     rows, cols = eligible // a, eligible % a
+    positions = cand.positions[rows, cols].double().numpy()
+    rotations = cand.rotations[rows, cols].double().numpy()
     counts = hand_collision_counts(
-        cand.positions[rows, cols].double().numpy(),
-        cand.rotations[rows, cols].double().numpy(),
-        obstacles,
-        gripper=config.gripper,
-        config=collision,
-        table_height=table_height,
+        positions, rotations, obstacles, gripper=config.gripper, config=collision, table_height=table_height
     )
-    free = torch.from_numpy(counts <= collision.max_points)
+    free_np = counts <= collision.max_points
+    if table_height is not None:
+        free_np &= hand_lowest_z(positions, rotations, gripper=config.gripper, config=collision) >= table_height
+    free = torch.from_numpy(free_np)
     valid = torch.zeros_like(cand.valid).flatten()
     valid[eligible[free]] = True
     return replace(cand, valid=valid.view_as(cand.valid)), int((~free).sum())

@@ -22,9 +22,10 @@ import json
 import logging
 import multiprocessing as mp
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import asdict, dataclass, field, is_dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -287,12 +288,14 @@ def run_one(
     return RunResult(run, rounds, attempts)
 
 
-def _worker(args: tuple[BenchmarkConfig, str, int, mp.Queue[RoundRecord], Path | None]) -> RunResult:
-    config, planner_spec, run, queue, image_dir = args
+def _worker(
+    args: tuple[BenchmarkConfig, str, dict[str, Any], int, mp.Queue[RoundRecord], Path | None],
+) -> RunResult:
+    config, planner_spec, planner_options, run, queue, image_dir = args
     import torch
 
     torch.set_num_threads(1)
-    planner = make_planner(planner_spec)
+    planner = make_planner(planner_spec, **planner_options)
     return run_one(config, planner, run, on_round=queue.put, image_dir=image_dir)
 
 
@@ -335,9 +338,11 @@ def run_benchmark(
     out: Path | None = None,
     workers: int = 1,
     progress: bool = True,
+    planner_options: Mapping[str, Any] | None = None,
 ) -> Summary:
     """Run ``config.runs`` runs with the planner named by ``planner`` (see
-    :func:`~.planners.make_planner`), write ``summary.json``, ``rounds.csv`` and
+    :func:`~.planners.make_planner`; ``planner_options`` are its keyword arguments, e.g.
+    ``{"config": DetectionConfig(...), "num_centers": 10}`` for a model planner), write ``summary.json``, ``rounds.csv`` and
     ``grasps.csv`` (and ``config.json``) under ``out``, and return the summary.
 
     ``workers > 1`` runs runs in parallel processes (one planner each). With
@@ -353,13 +358,14 @@ def run_benchmark(
         return out / "images" / (f"run{run:02d}" if config.runs > 1 else "")
 
     total = config.rounds * config.runs
+    options = dict(planner_options or {})
     import contextlib
 
     gen = _progress(total, f"{config.scene}/{config.view}") if progress else None
     update = next(gen) if gen is not None else (lambda r: None)
     try:
         if workers <= 1 or config.runs == 1:
-            p = make_planner(planner)
+            p = make_planner(planner, **options)
             results = [run_one(config, p, run, on_round=update, image_dir=image_dir(run)) for run in range(config.runs)]
         else:
             ctx = mp.get_context("spawn")
@@ -367,7 +373,7 @@ def run_benchmark(
                 queue = manager.Queue()
                 with ctx.Pool(min(workers, config.runs)) as pool:
                     pending = pool.map_async(
-                        _worker, [(config, planner, run, queue, image_dir(run)) for run in range(config.runs)]
+                        _worker, [(config, planner, options, run, queue, image_dir(run)) for run in range(config.runs)]
                     )
                     done = 0
                     while done < total:
@@ -388,10 +394,24 @@ def run_benchmark(
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         (out / "summary.json").write_text(json.dumps(summary.to_dict(), indent=2) + "\n")
-        (out / "config.json").write_text(json.dumps({"benchmark": config.to_dict(), "planner": planner}, indent=2) + "\n")
+        record = {"benchmark": config.to_dict(), "planner": planner, "planner_options": _jsonable(options)}
+        (out / "config.json").write_text(json.dumps(record, indent=2) + "\n")
         _write_csv(out / "rounds.csv", [r for res in results for r in res.rounds])
         _write_csv(out / "grasps.csv", [a for res in results for a in res.attempts])
     return summary
+
+
+def _jsonable(value: Any) -> Any:
+    """Dataclasses as dicts, tuples as lists, anything else unknown as its ``str``."""
+    if is_dataclass(value) and not isinstance(value, type):
+        return _jsonable(asdict(value))
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if value is None or isinstance(value, (bool, int, float, str)):
+        return value
+    return str(value)
 
 
 def failure_breakdown(summary: Summary) -> dict[str, int]:

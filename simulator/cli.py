@@ -9,6 +9,7 @@ import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 __all__ = ["benchmark_main", "benchmark_parser", "datagen_main", "datagen_parser", "prepare_main"]
 
@@ -47,7 +48,44 @@ def benchmark_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-images", action="store_true",
                    help="also draw each attempt into <out>/images/ (off by default; needs --out)")
     p.add_argument("--no-progress", action="store_true")
+    d = p.add_argument_group("detection (model and service planners; defaults: the library's)")
+    d.add_argument("--num-centers", type=int, default=None, help="neighbourhood centres k (default 10)")
+    d.add_argument("--min-quality", type=float, default=None, help="quality threshold (default 0.5)")
+    d.add_argument("--rank-by", choices=["quality", "height"], default=None,
+                   help="order of the attempts: best quality first (default) or highest TCP first")
+    d.add_argument("--no-collision-check", action="store_true",
+                   help="keep grasps whose hand meets the observed cloud")
+    d.add_argument("--approach-clearance", type=float, default=None,
+                   help="metres of approach swept by the collision check (default 0.05)")
     return p
+
+
+def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) -> dict[str, Any]:
+    """Keyword arguments of the model or service planner from the detection options."""
+    from dataclasses import replace
+
+    from orbitgrasp.model.collision import CollisionConfig
+    from orbitgrasp.model.detection import DetectionConfig
+
+    changes: dict[str, Any] = {}
+    if args.min_quality is not None:
+        changes["min_quality"] = args.min_quality
+    if args.rank_by is not None:
+        changes["rank_by"] = args.rank_by
+    if args.no_collision_check:
+        if args.approach_clearance is not None:
+            parser.error("--approach-clearance needs the collision check")
+        changes["collision"] = None
+    elif args.approach_clearance is not None:
+        changes["collision"] = CollisionConfig(approach_clearance=args.approach_clearance)
+    options: dict[str, Any] = {}
+    if changes:
+        options["config"] = replace(DetectionConfig(), **changes)
+    if args.num_centers is not None:
+        options["num_centers"] = args.num_centers
+    if options and args.planner.strip().lower() == "baseline":
+        parser.error("the detection options apply to the model and service planners, not 'baseline'")
+    return options
 
 
 def benchmark_main(argv: Sequence[str] | None = None) -> int:
@@ -71,7 +109,12 @@ def benchmark_main(argv: Sequence[str] | None = None) -> int:
         gui=args.gui,
         save_images=args.save_images,
     )
-    summary = run_benchmark(config, args.planner, out=args.out, workers=args.workers, progress=not args.no_progress)
+    try:
+        options = _planner_options(args, parser)
+    except ValueError as e:
+        parser.error(str(e))
+    summary = run_benchmark(config, args.planner, out=args.out, workers=args.workers,
+                            progress=not args.no_progress, planner_options=options)
     print(
         f"{args.scene}/{args.view} planner={args.planner}: "
         f"GSR {100 * summary.gsr['mean']:.1f} ± {100 * summary.gsr['std']:.1f} %, "

@@ -82,3 +82,31 @@ def test_cli_pile_round_with_shared_objects_and_multi_view(tmp_path: Path, share
     assert "GSR" in capsys.readouterr().out
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["config"]["objects"] == str(shared_objects) and summary["rounds"] == 1
+
+
+def test_cli_detection_options_reach_the_model_planner(tmp_path: Path, capsys) -> None:
+    code = benchmark_main(
+        ["--scene", "packed", "--rounds", "1", "--out", str(tmp_path), "--no-progress",
+         "--num-centers", "3", "--rank-by", "height", "--min-quality", "0.6", "--approach-clearance", "0.08"]
+    )
+    assert code == 0 and "GSR" in capsys.readouterr().out
+    options = json.loads((tmp_path / "config.json").read_text())["planner_options"]
+    assert options["num_centers"] == 3
+    assert options["config"]["rank_by"] == "height" and options["config"]["min_quality"] == 0.6
+    assert options["config"]["collision"]["approach_clearance"] == 0.08
+    rows = list(csv.DictReader((tmp_path / "grasps.csv").open()))
+    assert rows and all(float(r["quality"]) >= 0.6 for r in rows if r["outcome"] != "no_grasp")
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--planner", "baseline", "--rank-by", "height"], "not 'baseline'"),
+        (["--no-collision-check", "--approach-clearance", "0.1"], "needs the collision check"),
+        (["--approach-clearance", "-1"], "approach_clearance"),
+    ],
+)
+def test_cli_rejects_detection_options_that_cannot_apply(argv: list[str], message: str, capsys) -> None:
+    with pytest.raises(SystemExit) as e:
+        benchmark_main(["--rounds", "1", "--no-progress", *argv])
+    assert e.value.code == 2 and message in capsys.readouterr().err

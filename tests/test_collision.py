@@ -1,0 +1,85 @@
+"""The hand-versus-cloud and hand-versus-table checks: the swept approach and the palm."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial.transform import Rotation
+
+from orbitgrasp.model.collision import CollisionConfig, hand_boxes, hand_collision_counts, hand_lowest_z
+from orbitgrasp.model.detection import Candidates, DetectionConfig, cloud_collision_filter
+from orbitgrasp.model.grasp import PANDA
+
+IDENTITY = np.eye(3)[None]
+ORIGIN = np.zeros((1, 3))
+
+
+def _count(point, config: CollisionConfig = CollisionConfig()) -> int:
+    return int(hand_collision_counts(ORIGIN, IDENTITY, np.array([point]), config=config)[0])
+
+
+def test_the_approach_sweep_reaches_back_by_the_clearance() -> None:
+    still = CollisionConfig(approach_clearance=0.0)
+    rear = -PANDA.tcp_to_hand_origin  # the flange: the hand body's rear face
+    behind_body = [0.0, 0.05, rear - 0.03]
+    assert _count(behind_body, still) == 0  # not in the hand at the grasp pose
+    assert _count(behind_body) == 1  # but on the way there from 5 cm back
+    assert _count([0.0, 0.05, rear - 0.06]) == 0  # beyond the default 5 cm
+    assert _count([0.0, 0.05, rear - 0.06], CollisionConfig(approach_clearance=0.1)) == 1
+    # The object ahead of the fingertips and between the pads is what the hand reaches for.
+    for z in (PANDA.tip_ahead_of_tcp - 0.01, PANDA.tip_ahead_of_tcp + 0.03):
+        assert _count([0.0, 0.0, z]) == 0
+
+
+def test_the_clearance_must_be_a_length() -> None:
+    with pytest.raises(ValueError, match="approach_clearance"):
+        CollisionConfig(approach_clearance=-0.01)
+
+
+def _corners(gripper=PANDA, config=CollisionConfig()) -> np.ndarray:
+    centres, halves = hand_boxes(gripper, config)
+    signs = np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
+    return (centres[:, None, :] + signs[None] * halves[:, None, :]).reshape(-1, 3)
+
+
+def test_lowest_point_of_the_hand_matches_its_box_corners() -> None:
+    rng = np.random.default_rng(0)
+    rotations = Rotation.random(200, random_state=1).as_matrix()
+    positions = rng.uniform(-0.2, 0.2, size=(200, 3))
+    corners = _corners()
+    brute = (positions[:, None, :] + np.einsum("gij,cj->gci", rotations, corners))[..., 2].min(axis=1)
+    np.testing.assert_allclose(hand_lowest_z(positions, rotations), brute, atol=1e-12)
+    # Straight down: the fingertips are lowest, tip_ahead_of_tcp below the TCP.
+    down = np.diag([1.0, -1.0, -1.0])[None]
+    assert hand_lowest_z(ORIGIN, down)[0] == pytest.approx(-PANDA.tip_ahead_of_tcp)
+
+
+def _candidates(positions: np.ndarray, rotations: np.ndarray) -> Candidates:
+    q = positions.shape[0]
+    t = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+    return Candidates(
+        scene_index=torch.arange(q), contacts=t(positions), normals=t(np.tile([0.0, 0.0, 1.0], (q, 1))),
+        approaches=t(rotations[:, None, :, 2]), rotations=t(rotations[:, None]), positions=t(positions[:, None]),
+        logits=torch.full((q, 1), 3.0), valid=torch.ones(q, 1, dtype=torch.bool),
+        coefficients=torch.zeros(q, 9),
+    )
+
+
+def test_a_side_grasp_whose_palm_dips_into_the_table_is_dropped() -> None:
+    """An empty cloud: only the table can stop a grasp. A horizontal approach 4 cm above
+    the table with the closing direction level clears it (the palm is 6.3 cm thick); with
+    the closing direction tilted 20 degrees, the 20 cm wide palm's low corner dips in."""
+    tilt = np.radians(20.0)
+    z = np.array([1.0, 0.0, 0.0])  # approach along +x
+    closing = [np.array([0.0, np.cos(tilt), np.sin(tilt)]), np.array([0.0, 1.0, 0.0])]
+    rotations = np.stack([np.column_stack([np.cross(y, z), y, z]) for y in closing])
+    positions = np.array([[0.0, 0.0, 0.04], [0.0, 0.0, 0.04]])
+    lowest = hand_lowest_z(positions, rotations)
+    assert lowest[0] < 0.0 < lowest[1]
+    cand = _candidates(positions, rotations)
+    out, dropped = cloud_collision_filter(cand, np.zeros((0, 3)), DetectionConfig(), table_height=0.0)
+    assert dropped == 1 and out.valid[:, 0].tolist() == [False, True]
+    # Without a known table, nothing is dropped.
+    out, dropped = cloud_collision_filter(cand, np.zeros((0, 3)), DetectionConfig(), table_height=None)
+    assert dropped == 0 and out.valid.all()
