@@ -7,7 +7,12 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from orbitgrasp.model.collision import CollisionConfig, hand_boxes, hand_collision_counts, hand_lowest_z
+from orbitgrasp.model.collision import (
+    CollisionConfig,
+    hand_boxes,
+    hand_collision_counts,
+    hand_lowest_z,
+)
 from orbitgrasp.model.detection import Candidates, DetectionConfig, cloud_collision_filter
 from orbitgrasp.model.grasp import PANDA
 
