@@ -239,15 +239,26 @@ class GraspQualityNet(nn.Module):
                 m.grid_dtype = dtype
         return self
 
-    def set_checkpointing(self, enabled: bool) -> GraspQualityNet:
-        """Recompute the attention's per-edge work in the backward pass (training memory).
+    def set_checkpointing(self, mode: bool | str) -> GraspQualityNet:
+        """Recompute attention blocks' per-edge work in the backward pass (training memory).
 
-        With it, a training step keeps only node features for the backward pass (about
-        one forward more of compute); without it every edge chunk's intermediates are kept.
+        ``mode``: ``True`` or ``"all"``: every attention block (a training step keeps only
+        node features for the backward pass, about one forward more of compute);
+        ``"sampling"``: only the blocks on the down- and up-sampling edge sets (the
+        first block of each level but the finest going down, and of each level but the
+        coarsest going up: with the paper's radii about 40% of the edges, so the
+        recomputation costs about 40% of a forward); ``False`` or ``"none"``: nothing is
+        recomputed and every edge chunk keeps its (already compact) intermediates.
         """
+        modes = {True: "all", False: "none", "all": "all", "sampling": "sampling", "none": "none"}
+        if mode not in modes:
+            raise ValueError(f"checkpointing mode must be one of True, False, 'all', 'sampling', 'none'; got {mode!r}")
+        kind = modes[mode]
+        sampling = {id(self.down[i][0].attention) for i in range(1, len(self.down))}
+        sampling |= {id(self.up[i][0].attention) for i in range(len(self.up) - 1)}
         for m in self.modules():
             if isinstance(m, EquivariantGraphAttention):
-                m.checkpoint = enabled
+                m.checkpoint = kind == "all" or (kind == "sampling" and id(m) in sampling)
         return self
 
     # ------------------------------------------------------------------ accounting

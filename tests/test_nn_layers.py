@@ -372,3 +372,59 @@ def test_feed_forward_without_grid_mlp(dtype):
     )
     assert layer.grid_weight is None
     assert_equivariant(layer, [(_features(5, 3, 6), sh_rep(3, -2))], sh_rep(3, -2), dtype=dtype)
+
+
+@pytest.mark.parametrize("kind", ["quadratic", "silu"])
+def test_grid_projection_recomputes_the_grid_with_exact_gradients(kind: str) -> None:
+    """The memory-saving grid activation: same values as the plain chain, gradients that
+    pass gradcheck (float64), and nothing of grid size saved for the backward pass."""
+    from orbitgrasp.model.nn._activation import grid_projection, prescaled_activation
+
+    torch.manual_seed(0)
+    to_g = torch.randn(35, 14, dtype=torch.float64)
+    from_g = torch.randn(14, 35, dtype=torch.float64)
+    h = torch.randn(6, 14, 5, dtype=torch.float64, requires_grad=True)
+    plain = from_g @ prescaled_activation(to_g @ h, kind)
+    torch.testing.assert_close(grid_projection(h, to_g, from_g, kind), plain)
+    with torch.no_grad():
+        torch.testing.assert_close(grid_projection(h, to_g, from_g, kind), plain)
+    assert torch.autograd.gradcheck(lambda x: grid_projection(x, to_g, from_g, kind), (h,))
+    saved: list[torch.Size] = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.shape) or t, lambda t: t):
+        grid_projection(h, to_g, from_g, kind).sum().backward()
+    assert torch.Size([6, 35, 5]) not in saved and torch.Size([6, 14, 5]) in saved
+
+
+@pytest.mark.parametrize("kind", ["quadratic", "silu"])
+def test_grid_mlp_recomputes_both_grids_with_exact_gradients(kind: str) -> None:
+    from orbitgrasp.model.nn._activation import grid_mlp, prescaled_activation
+
+    torch.manual_seed(1)
+    to_g = torch.randn(20, 9, dtype=torch.float64)
+    from_g = torch.randn(9, 20, dtype=torch.float64)
+    y = torch.randn(4, 9, 6, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(6, 6, dtype=torch.float64, requires_grad=True)
+    plain = from_g @ prescaled_activation(prescaled_activation(to_g @ y, kind) @ w, kind)
+    torch.testing.assert_close(grid_mlp(y, to_g, from_g, w, kind), plain)
+    assert torch.autograd.gradcheck(lambda a, b: grid_mlp(a, to_g, from_g, b, kind), (y, w))
+    saved: list[torch.Size] = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.shape) or t, lambda t: t):
+        grid_mlp(y, to_g, from_g, w, kind).sum().backward()
+    assert torch.Size([4, 20, 6]) not in saved
+
+
+def test_so2_convolution_with_radial_weights_has_exact_gradients() -> None:
+    """The radial product is recomputed in the backward pass; gradcheck in float64."""
+    torch.manual_seed(2)
+    conv = SO2Convolution(2, 2, 3, 2, extra_m0_channels=2).double()
+    kept = conv.layout.num_kept
+    x = torch.randn(5, kept, 3, dtype=torch.float64, requires_grad=True)
+    radial = torch.randn(5, kept, 3, dtype=torch.float64, requires_grad=True)
+
+    # The parameters are passed so that gradcheck perturbs them (they are conv's own tensors).
+    assert torch.autograd.gradcheck(lambda a, r, *params: conv(a, r), (x, radial, *conv.parameters()))
+    with torch.no_grad():
+        y_ng, extra_ng = conv(x.clone(), radial)
+    y, extra = conv(x, radial)
+    torch.testing.assert_close(y, y_ng)
+    torch.testing.assert_close(extra, extra_ng)

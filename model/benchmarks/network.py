@@ -39,6 +39,9 @@ __all__ = ["ROOFLINE_GFLOPS", "main", "synthetic_neighbourhoods", "synthetic_sce
 #: Measured matmul rooflines of the project's 2-core CPU (machine notes), GFLOP/s.
 ROOFLINE_GFLOPS = {"fp32": 170.0, "bf16": 450.0}
 
+#: Checkpointing mode of the training-step measurement (see ``GraspQualityNet.set_checkpointing``).
+DEFAULT_CHECKPOINT = "sampling"
+
 
 # --------------------------------------------------------------------------- inputs
 def synthetic_scene(seed: int = 0, *, dtype: torch.dtype = torch.float32):
@@ -124,7 +127,7 @@ def measure(
     dtype: str,
     repeat: int,
     backward: bool,
-    checkpoint: bool = True,
+    checkpoint: bool | str = True,
 ) -> dict:
     """One benchmark record (the keys of ``--json``)."""
     dev = torch.device(device)
@@ -302,9 +305,14 @@ def _parser() -> argparse.ArgumentParser:
         "--no-backward", action="store_true", help="skip the forward+backward measurement"
     )
     ap.add_argument(
-        "--no-checkpoint",
-        action="store_true",
-        help="training step without recomputing edge chunks (faster where memory allows, much more memory)",
+        "--checkpoint",
+        choices=["all", "sampling", "none"],
+        default=DEFAULT_CHECKPOINT,
+        help="attention blocks recomputed in the training step's backward pass "
+        f"(GraspQualityNet.set_checkpointing; default {DEFAULT_CHECKPOINT})",
+    )
+    ap.add_argument(
+        "--no-checkpoint", action="store_true", help="same as --checkpoint none"
     )
     ap.add_argument(
         "--component", choices=["so2"], help="time one component instead of the network"
@@ -405,7 +413,7 @@ def main(argv: list[str] | None = None) -> int:
                 dtype=args.dtype,
                 repeat=args.repeat,
                 backward=not args.no_backward and (k == 1 or args.k is not None),
-                checkpoint=not args.no_checkpoint,
+                checkpoint="none" if args.no_checkpoint else args.checkpoint,
             )
             if args.json:
                 print(json.dumps(rec))

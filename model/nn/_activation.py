@@ -31,6 +31,8 @@ __all__ = [
     "SeparableS2Activation",
     "SmoothLeakyReLU",
     "grid_activation",
+    "grid_mlp",
+    "grid_projection",
     "prescale",
     "prescaled_activation",
 ]
@@ -72,6 +74,90 @@ def prescaled_activation(v: Tensor, kind: str) -> Tensor:
     if kind == "quadratic":
         return _PrescaledQuadratic.apply(v) if v.requires_grad else torch.addcmul(v, v, v)
     return grid_activation(v, kind)
+
+
+class _GridProjection(torch.autograd.Function):
+    """``from_g @ sigma(to_g @ h)`` that saves only ``h``: the ``(..., G, C)`` grid values are
+    recomputed in the backward pass (one small matmul) instead of being stored."""
+
+    @staticmethod
+    def forward(ctx, h: Tensor, to_g: Tensor, from_g: Tensor, kind: str) -> Tensor:
+        ctx.save_for_backward(h, to_g, from_g)
+        ctx.kind = kind
+        return torch.matmul(from_g, _act_(torch.matmul(to_g, h.to(to_g.dtype)), kind))
+
+    @staticmethod
+    def backward(ctx, gy: Tensor) -> tuple[Tensor | None, None, None, None]:
+        h, to_g, from_g = ctx.saved_tensors
+        v = torch.matmul(to_g, h.to(to_g.dtype))
+        u = _times_derivative_(torch.matmul(from_g.transpose(0, 1), gy.to(to_g.dtype)), v, ctx.kind)
+        return torch.matmul(to_g.transpose(0, 1), u).to(h.dtype), None, None, None
+
+
+def _times_derivative_(u: Tensor, v: Tensor, kind: str) -> Tensor:
+    """``u * sigma'(v)`` in place in ``u`` (``v`` is overwritten for ``silu``), for the
+    prescaled ``sigma`` of :func:`prescaled_activation`."""
+    if kind == "quadratic":  # d(v + v^2) = (1 + 2 v) dv
+        return u.addcmul_(u, v, value=2.0)
+    s = torch.sigmoid(v)  # silu'(v) = s (1 + v (1 - s))
+    return u.mul_(s.mul_(v.mul_(1.0 - s).add_(1.0)))
+
+
+def _act(v: Tensor, kind: str) -> Tensor:
+    return torch.addcmul(v, v, v) if kind == "quadratic" else F.silu(v)
+
+
+class _GridMLP(torch.autograd.Function):
+    """``from_g @ sigma(sigma(to_g @ y) @ w)`` that saves only ``y`` and ``w``; the two
+    ``(..., G, C)`` grid tensors are recomputed in the backward pass."""
+
+    @staticmethod
+    def forward(ctx, y: Tensor, to_g: Tensor, from_g: Tensor, w: Tensor, kind: str) -> Tensor:
+        ctx.save_for_backward(y, to_g, from_g, w)
+        ctx.kind = kind
+        return _grid_mlp_values(y, to_g, from_g, w, kind)
+
+    @staticmethod
+    def backward(ctx, gz: Tensor) -> tuple[Tensor, None, None, Tensor, None]:
+        y, to_g, from_g, w = ctx.saved_tensors
+        kind = ctx.kind
+        v1 = torch.matmul(to_g, y)
+        g1 = _act(v1, kind)
+        u = _times_derivative_(torch.matmul(from_g.transpose(0, 1), gz), torch.matmul(g1, w), kind)
+        c = w.shape[0]
+        dw = g1.reshape(-1, c).transpose(0, 1) @ u.reshape(-1, u.shape[-1])
+        u = _times_derivative_(torch.matmul(u, w.transpose(0, 1)), v1, kind)
+        return torch.matmul(to_g.transpose(0, 1), u), None, None, dw, None
+
+
+def grid_mlp(y: Tensor, to_g: Tensor, from_g: Tensor, w: Tensor, kind: str) -> Tensor:
+    """``from_g @ sigma(sigma(to_g @ y) @ w)`` for ``y`` ``(..., n, C)``, ``to_g`` ``(G, n)`` and
+    ``w`` ``(C, C)`` prescaled (see :func:`prescaled_activation`), ``from_g`` ``(n, G)``; with
+    gradients only ``y`` and ``w`` are kept for the backward pass."""
+    if torch.is_grad_enabled() and (y.requires_grad or w.requires_grad):
+        return _GridMLP.apply(y, to_g, from_g, w, kind)
+    return _grid_mlp_values(y, to_g, from_g, w, kind)
+
+
+def _act_(v: Tensor, kind: str) -> Tensor:
+    return v.addcmul_(v, v) if kind == "quadratic" else F.silu(v, inplace=True)
+
+
+def _grid_mlp_values(y: Tensor, to_g: Tensor, from_g: Tensor, w: Tensor, kind: str) -> Tensor:
+    return torch.matmul(from_g, _act_(torch.matmul(_act_(torch.matmul(to_g, y), kind), w), kind))
+
+
+def grid_projection(h: Tensor, to_g: Tensor, from_g: Tensor, kind: str) -> Tensor:
+    """``from_g @ sigma(to_g @ h)`` for ``h`` ``(..., n, C)``, ``to_g`` ``(G, n)`` (prescaled,
+    see :func:`prescaled_activation`), ``from_g`` ``(n_out, G)``; in ``to_g``'s dtype.
+
+    With gradients it keeps only ``h`` for the backward pass (the grid values, ``G / n``
+    times larger and in float32, are recomputed), which is what bounds the training
+    memory of the edge activations.
+    """
+    if torch.is_grad_enabled() and h.requires_grad:
+        return _GridProjection.apply(h, to_g, from_g, kind)
+    return torch.matmul(from_g, _act_(torch.matmul(to_g, h.to(to_g.dtype)), kind))
 
 
 class SmoothLeakyReLU(nn.Module):

@@ -30,7 +30,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
-from ._activation import SeparableS2Activation, SmoothLeakyReLU, prescaled_activation
+from ._activation import SeparableS2Activation, SmoothLeakyReLU, grid_projection
 from ._drop import EquivariantDropout
 from ._graph import EdgeSet
 from ._layout import EdgeLayout, edge_wigner
@@ -45,11 +45,26 @@ __all__ = ["EquivariantGraphAttention"]
 RBF_CACHE_ENTRIES = 1 << 26
 
 
-def _activation_(v: Tensor, kind: str) -> Tensor:
-    """In-place :func:`prescaled_activation` (inference only)."""
-    if kind == "quadratic":
-        return v.addcmul_(v, v)
-    return F.silu(v, inplace=True)
+class _SumIntoTargets(torch.autograd.Function):
+    """``index_add`` of edge values into their targets whose backward keeps only the index
+    (autograd's ``index_add`` keeps the whole ``(E, ...)`` source for ``expand_as``)."""
+
+    @staticmethod
+    def forward(ctx, values: Tensor, index: Tensor, num_targets: int) -> Tensor:
+        ctx.save_for_backward(index)
+        return values.new_zeros(num_targets, *values.shape[1:]).index_add_(0, index, values)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:
+        (index,) = ctx.saved_tensors
+        return grad.index_select(0, index), None, None
+
+
+def sum_into_targets(values: Tensor, index: Tensor, num_targets: int) -> Tensor:
+    """``(E, ...)`` edge values summed into ``(num_targets, ...)`` rows by ``index`` ``(E,)``."""
+    if torch.is_grad_enabled() and values.requires_grad:
+        return _SumIntoTargets.apply(values, index, num_targets)
+    return values.new_zeros(num_targets, *values.shape[1:]).index_add_(0, index, values)
 
 
 class EquivariantGraphAttention(nn.Module):
@@ -209,10 +224,14 @@ class EquivariantGraphAttention(nn.Module):
         )
         gates = extra[:, self.heads * self.alpha_channels :]
         # 3. attention weights: softmax over each target's incoming edges (in float32 or better).
-        alpha = F.layer_norm(
-            alpha, (self.alpha_channels,), *prep["alpha_norm"], eps=self.alpha_norm.eps
-        )
-        logits = (self.alpha_act(alpha) * prep["alpha_dot"]).sum(-1)  # (E, heads)
+        # With gradients the small logit chain is recomputed in the backward pass rather than
+        # keeping its four (E, heads, alpha) intermediates.
+        if torch.is_grad_enabled() and not self.checkpoint:
+            logits = checkpoint(
+                self._logits, alpha, *prep["alpha_norm"], prep["alpha_dot"], use_reentrant=False
+            )
+        else:
+            logits = self._logits(alpha, *prep["alpha_norm"], prep["alpha_dot"])
         if logits.dtype not in (torch.float32, torch.float64):
             logits = logits.float()
         n = d1 - d0 + 1  # with the dummy target of the padding
@@ -229,14 +248,9 @@ class EquivariantGraphAttention(nn.Module):
         # batched products are slower than float32 ones (measured), and it keeps sigma accurate.
         to_g, from_g = prep["grid"]
         gd = to_g.dtype
-        g = torch.matmul(to_g, hidden.to(gd))
         grad = torch.is_grad_enabled()
-        g = (
-            prescaled_activation(g, self.activation.activation)
-            if grad
-            else _activation_(g, self.activation.activation)
-        )
-        act = torch.matmul(from_g, g)  # row 0 (l = 0) is replaced by the gate path
+        # row 0 (l = 0) is replaced by the gate path; with gradients only `hidden` is kept
+        act = grid_projection(hidden, to_g, from_g, self.activation.activation)
         act[:, 0] = F.silu(gates.to(gd))
         act = act.to(msg.dtype)
         value, _ = self.conv2(act, None, prep["w2"])  # (E, kept, heads V)
@@ -246,7 +260,12 @@ class EquivariantGraphAttention(nn.Module):
         value = value * att if grad else value.mul_(att)
         # 5. back to the global frame and sum into the targets (accumulated in the output dtype).
         out = torch.bmm(d.transpose(1, 2), value).to(out_dtype)  # (E, K, heads V)
-        return out.new_zeros(n, out.shape[1], out.shape[2]).index_add_(0, dst_local, out)[:-1]
+        return sum_into_targets(out, dst_local, n)[:-1]
+
+    def _logits(self, alpha: Tensor, weight: Tensor, bias: Tensor, dot: Tensor) -> Tensor:
+        """``(E, heads, alpha) -> (E, heads)``: ``dot . SmoothLeakyReLU(LayerNorm(alpha))``."""
+        alpha = F.layer_norm(alpha, (self.alpha_channels,), weight, bias, eps=self.alpha_norm.eps)
+        return (self.alpha_act(alpha) * dot).sum(-1)
 
     def flops(self, num_edges: int, num_dst: int) -> int:
         """Matmul FLOPs of one forward (radial MLP, rotations, SO(2) convs, grid maps, projection)."""

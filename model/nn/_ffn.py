@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ._activation import prescale, prescaled_activation
+from ._activation import grid_mlp, grid_projection, prescale
 from ._grid import S2Grid
 from ._linear import SO3Linear
 
@@ -35,12 +35,6 @@ __all__ = ["GridFeedForward"]
 
 #: Nodes per grid chunk in inference (bounds the ``(N, G, H)`` temporaries).
 NODE_CHUNK = 2048
-
-
-def _inplace(g: Tensor, kind: str) -> Tensor:
-    if kind == "quadratic":
-        return g.addcmul_(g, g)
-    return F.silu(g, inplace=True)
 
 
 class GridFeedForward(nn.Module):
@@ -96,11 +90,10 @@ class GridFeedForward(nn.Module):
         cd = y.dtype
         to_g, from_g = self.grid.matrices(torch.float64 if cd == torch.float64 else torch.float32)
         a = prescale(self.activation)
-        act = prescaled_activation if torch.is_grad_enabled() else _inplace  # inference: in place
-        g = act(torch.matmul((to_g * a).to(cd), y), self.activation)
-        if self.grid_weight is not None:
-            g = act(g @ (self.grid_weight * a).to(cd), self.activation)
-        return torch.matmul(from_g.to(cd), g).to(out_dtype)
+        to_g, from_g = (to_g * a).to(cd), from_g.to(cd)
+        if self.grid_weight is not None:  # with gradients, the grid values are recomputed
+            return grid_mlp(y, to_g, from_g, (self.grid_weight * a).to(cd), self.activation).to(out_dtype)
+        return grid_projection(y, to_g, from_g, self.activation).to(out_dtype)
 
     def flops(self, rows: int) -> int:
         k = (self.lmax + 1) ** 2

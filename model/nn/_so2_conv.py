@@ -32,6 +32,41 @@ from ._layout import EdgeLayout
 __all__ = ["SO2Convolution"]
 
 
+class _RadialSO2(torch.autograd.Function):
+    """``SO2Convolution`` of ``x * radial`` that keeps ``x`` and ``radial`` for the backward
+    pass but not their product (recomputed there: one elementwise pass, against a stored
+    copy of ``(E, kept, C_in)`` per order)."""
+
+    @staticmethod
+    def forward(ctx, conv: SO2Convolution, x: Tensor, radial: Tensor, bias: Tensor | None, *weights: Tensor):
+        ctx.conv = conv
+        ctx.has_bias = bias is not None
+        ctx.save_for_backward(x, radial, *weights)
+        return conv._blocks(x * radial, list(weights), bias)
+
+    @staticmethod
+    def backward(ctx, gy: Tensor | None, gextra: Tensor | None):
+        x, radial, *weights = ctx.saved_tensors
+        conv: SO2Convolution = ctx.conv
+        e, n0, c_out = x.shape[0], conv.lmax + 1, conv.out_channels
+        offs = conv.layout.block_offsets
+        xr = x * radial
+        if gy is None:
+            gy = x.new_zeros(e, x.shape[1], c_out)
+        g0 = gy[:, :n0].reshape(e, -1)
+        if conv.extra:
+            g0 = torch.cat([g0, gextra if gextra is not None else g0.new_zeros(e, conv.extra)], 1)
+        grads = [xr[:, : offs[1]].reshape(e, -1).transpose(0, 1) @ g0]
+        gx = [(g0 @ weights[0].transpose(0, 1)).view(e, n0, -1)]
+        for i, w in enumerate(weights[1:], start=1):
+            gi = gy[:, offs[i] : offs[i + 1]].reshape(e, -1)
+            grads.append(xr[:, offs[i] : offs[i + 1]].reshape(e, -1).transpose(0, 1) @ gi)
+            gx.append((gi @ w.transpose(0, 1)).view(e, offs[i + 1] - offs[i], -1))
+        gxr = torch.cat(gx, 1)
+        gbias = g0.sum(0) if ctx.has_bias else None
+        return None, gxr * radial, gxr * x, gbias, *grads
+
+
 class SO2Convolution(nn.Module):
     """See the module doc."""
 
@@ -88,16 +123,19 @@ class SO2Convolution(nn.Module):
         if weights is None:
             weights = self.fused_weights(x.dtype)
         if radial is not None:
-            x = x * radial if torch.is_grad_enabled() else x.mul_(radial)
+            if torch.is_grad_enabled():
+                bias = self.bias_m0.to(x.dtype) if self.bias_m0 is not None else None
+                return _RadialSO2.apply(self, x, radial, bias, *weights)
+            x = x.mul_(radial)
+        return self._blocks(x, weights, self.bias_m0.to(x.dtype) if self.bias_m0 is not None else None)
+
+    def _blocks(self, x: Tensor, weights: list[Tensor], bias: Tensor | None) -> tuple[Tensor, Tensor]:
         e = x.shape[0]
         offs = self.layout.block_offsets
         n0 = self.lmax + 1
         c_out = self.out_channels
         x0 = x[:, : offs[1]].reshape(e, -1)
-        if self.bias_m0 is not None:
-            y0 = torch.addmm(self.bias_m0.to(x.dtype), x0, weights[0])
-        else:
-            y0 = x0 @ weights[0]
+        y0 = torch.addmm(bias, x0, weights[0]) if bias is not None else x0 @ weights[0]
         blocks = [y0[:, : n0 * c_out].reshape(e, n0, c_out)]
         for i, w in enumerate(weights[1:], start=1):
             blocks.append((x[:, offs[i] : offs[i + 1]].reshape(e, -1) @ w).reshape(e, -1, c_out))
