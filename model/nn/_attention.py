@@ -182,9 +182,10 @@ class EquivariantGraphAttention(nn.Module):
                 return checkpoint(self._chunk, *a, use_reentrant=False)
         else:
             run = self._chunk
-        # The radial basis is shared by the blocks on this edge set: stored while small, else per chunk.
+        # The radial basis is shared by the blocks on a shared edge set: stored while small, else
+        # per chunk (always per chunk on a single-use set, where storing it would only hold memory).
         rbf_all = None
-        if pad.length.shape[0] * self.rbf.num_basis <= RBF_CACHE_ENTRIES:
+        if edges.shared and pad.length.shape[0] * self.rbf.num_basis <= RBF_CACHE_ENTRIES:
             rbf_all = edges.cached(
                 ("rbf", self.rbf.num_basis, dtype), lambda: self.rbf(pad.length).to(dtype)
             )

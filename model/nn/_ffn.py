@@ -34,7 +34,7 @@ __all__ = ["GridFeedForward"]
 
 
 #: Nodes per grid chunk in inference (bounds the ``(N, G, H)`` temporaries).
-NODE_CHUNK = 2048
+NODE_CHUNK = 512
 
 
 class GridFeedForward(nn.Module):
