@@ -76,6 +76,7 @@ QUERY_PARAMETERS: dict[str, tuple[tuple[str, ...], str]] = {
     "table_height": (("table_height",), "scalar"),
     "table_collision": (("table_collision",), "scalar"),
     "collision_check": (("collision_check",), "scalar"),
+    "approach_clearance": (("approach_clearance",), "scalar"),
     "target_box": (("target", "box"), "box"),
     "target_indices": (("target", "indices"), "list"),
     "gripper_max_opening": (("gripper", "max_opening"), "scalar"),

@@ -73,7 +73,8 @@ def model_arguments(call: DetectCall) -> tuple[dict[str, Any], DetectionConfig]:
         palm = o.gripper.palm_size
     collision = None
     if o.collision_check:
-        collision = CollisionConfig() if palm is None else CollisionConfig(palm_size=palm)
+        sweep = {"approach_clearance": o.approach_clearance}
+        collision = CollisionConfig(**sweep) if palm is None else CollisionConfig(palm_size=palm, **sweep)
     config = DetectionConfig(
         orbit_samples=o.orbit_samples,
         min_quality=o.min_quality,

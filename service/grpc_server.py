@@ -58,7 +58,7 @@ def options_from_proto(req: Any) -> GraspOptions:
     """The :class:`GraspOptions` of a ``DetectRequest`` (unset optional fields: the defaults)."""
     tree: dict[str, Any] = {}
     for name in ("num_centers", "orbit_samples", "min_quality", "top_k", "max_approach_angle_deg",
-                 "table_height", "table_collision", "collision_check"):
+                 "table_height", "table_collision", "collision_check", "approach_clearance"):
         if req.HasField(name):
             tree[name] = getattr(req, name)
     if req.HasField("camera_position"):

@@ -123,7 +123,18 @@ class GraspOptions(_Strict):
     table_collision: bool = Field(
         True, description="keep finger boxes above the table (given or fitted) by backing grasps off"
     )
-    collision_check: bool = Field(True, description="drop grasps whose hand or fingers meet the observed cloud")
+    collision_check: bool = Field(
+        True,
+        description="drop grasps whose hand, swept over the approach, meets the observed cloud or the table",
+    )
+    approach_clearance: float = Field(
+        0.05,
+        ge=0.0,
+        le=0.3,
+        allow_inf_nan=False,
+        description="metres of approach, from the pre-grasp to the grasp, swept by the collision check "
+        "(0: the grasp pose only); only used when collision_check is true",
+    )
     target: TargetOptions | None = Field(None, description="grasps on this object only (k = 1)")
     gripper: GripperOptions | None = Field(None, description="gripper geometry (default: Franka Panda)")
     return_coefficients: bool = Field(False, description="include per-point SH coefficients")

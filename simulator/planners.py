@@ -252,6 +252,7 @@ class ModelPlanner:
 _MAX_TOP_K = 1000
 _MAX_CENTERS = 64
 _MAX_ORBIT = 360
+_MAX_APPROACH_CLEARANCE = 0.3
 
 
 class HttpPlanner:
@@ -263,8 +264,9 @@ class HttpPlanner:
         token: bearer token (default ``$ORBITGRASP_TOKEN``).
         config: detection thresholds, as for :class:`ModelPlanner`. The service exposes
             ``orbit_samples``, ``min_quality``, ``top_k`` (``None`` is sent as the
-            service's maximum, 1000), ``table_height`` and the collision check (on with
-            the default thresholds, or off: ``collision=None``); any other field must keep
+            service's maximum, 1000), ``table_height`` and the collision check (off:
+            ``collision=None``; on with the default thresholds but for
+            ``approach_clearance``, at most 0.3 m); any other field must keep
             its default (``ValueError`` otherwise), except ``rank_by="height"``, which is
             applied here by re-sorting the returned grasps by TCP height (the service
             suppressed near-duplicates in quality order, so the set can differ slightly
@@ -304,8 +306,12 @@ class HttpPlanner:
                          "nms_rotation_deg", "gripper")
             if getattr(self.config, name) != getattr(default, name)
         ]
-        if self.config.collision not in (None, default.collision):
-            unsupported.append("collision thresholds")
+        collision = self.config.collision
+        if collision is not None and default.collision is not None:
+            # the service takes the sweep; every other threshold must be the default
+            same_sweep = replace(collision, approach_clearance=default.collision.approach_clearance)
+            if same_sweep != default.collision:
+                unsupported.append("collision thresholds other than approach_clearance")
         if unsupported:
             raise ValueError(f"the service does not expose {', '.join(unsupported)}")
         if not 1 <= num_centers <= _MAX_CENTERS:
@@ -314,6 +320,8 @@ class HttpPlanner:
             raise ValueError(f"orbit_samples must be <= {_MAX_ORBIT} for the service")
         if self.config.top_k is not None and self.config.top_k > _MAX_TOP_K:
             raise ValueError(f"top_k must be <= {_MAX_TOP_K} for the service")
+        if collision is not None and collision.approach_clearance > _MAX_APPROACH_CLEARANCE:
+            raise ValueError(f"approach_clearance must be <= {_MAX_APPROACH_CLEARANCE} m for the service")
         self.url = url
         self.num_centers = num_centers
         self.workspace = workspace
@@ -346,6 +354,7 @@ class HttpPlanner:
             info["error"] = str(e)
             return PlanResult(empty_grasps(), {"total": time.perf_counter() - t0}, info)
         t1 = time.perf_counter()
+        collision = self.config.collision
         try:
             response = self.client.detect(
                 pts,
@@ -357,6 +366,7 @@ class HttpPlanner:
                 top_k=self.config.top_k or _MAX_TOP_K,
                 table_height=float(table_height),
                 collision_check=self.config.collision is not None,
+                approach_clearance=None if collision is None else collision.approach_clearance,
                 return_point_quality=self.return_point_quality,
                 wire_format=self.wire_format,
             )

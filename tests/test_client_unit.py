@@ -144,6 +144,41 @@ def test_both_formats_carry_the_same_float32_values():
     assert float(query["min_quality"]) == payload["min_quality"]
 
 
+def test_approach_clearance_travels_in_the_query_and_the_json_body(tmp_path, monkeypatch):
+    seen: list[httpx.Request] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(request)
+        return httpx.Response(200, json=ANSWER)
+
+    transport = httpx.MockTransport(handler)
+    with OrbitGraspClient(base_url="http://test", transport=transport) as c:
+        c.detect(cloud(BINARY_MIN_POINTS), collision_check=True, approach_clearance=0.1)
+        c.detect(cloud(10), approach_clearance=np.float32(0.0))
+        c.detect(cloud(10), approach_clearance=None)  # None: the service's default
+
+    async def main():
+        async with AsyncOrbitGraspClient(base_url="http://test", transport=transport) as c:
+            await c.detect(cloud(10), approach_clearance=0.15)
+
+    asyncio.run(main())
+    assert dict(seen[0].url.params) == {"collision_check": "true", "approach_clearance": "0.1"}
+    assert json.loads(seen[1].content)["approach_clearance"] == 0.0 and not seen[1].url.params
+    assert "approach_clearance" not in json.loads(seen[2].content)
+    assert json.loads(seen[3].content)["approach_clearance"] == 0.15
+
+    # the command line: --approach-clearance
+    from orbitgrasp_client import cli
+
+    monkeypatch.setattr(cli, "OrbitGraspClient", lambda **kw: OrbitGraspClient(**kw, transport=transport))
+    path = tmp_path / "cloud.npy"
+    np.save(path, cloud(10))
+    assert cli.main(["--url", "http://test", "detect", str(path), "--approach-clearance", "0.1"]) == 0
+    assert json.loads(seen[4].content)["approach_clearance"] == 0.1
+    assert cli.main(["--url", "http://test", "detect", str(path)]) == 0
+    assert "approach_clearance" not in json.loads(seen[5].content)
+
+
 def test_query_flattening_of_targets_and_boxes():
     assert query_parameters({"target": {"indices": np.array([3, 4, 5])}}) == {"target_indices": "3,4,5"}
     box = {"box": {"lower": [0, 0, 0.05], "upper": [0.1, 0.1, 0.2]}}

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
+from orbitgrasp.model.collision import CollisionConfig, hand_collision_counts, hand_lowest_z
 
 
 @pytest.fixture(scope="module")
@@ -105,6 +106,60 @@ def test_unversioned_path_answers_like_v1(server_url, cloud):
     assert [g["pose"] for g in a["grasps"]] == [g["pose"] for g in b["grasps"]]
 
 
+TABLE = 0.05
+SHELF_BOX = {"lower": [0.12, 0.13, 0.051], "upper": [0.18, 0.17, 0.115]}
+
+
+def shelf_scene(spacing: float = 0.003) -> np.ndarray:
+    """A 5 x 3 x 6 cm box on a table under a shelf 12 cm above its top (table, box faces
+    but the bottom, shelf: each a grid, 0.3 mm noise)."""
+    rng = np.random.default_rng(0)
+    half, xy = np.array([0.025, 0.015, 0.03]), np.array([0.15, 0.15])
+    centre = np.array([*xy, TABLE + half[2]])
+    tx, ty = np.meshgrid(np.arange(0.0, 0.3, spacing), np.arange(0.0, 0.3, spacing))
+    table = np.stack([tx.ravel(), ty.ravel(), np.full(tx.size, TABLE)], 1)
+    parts = [table[~(np.abs(table[:, :2] - xy) <= half[:2]).all(axis=1)]]
+    for axis, sign in ((0, 1), (0, -1), (1, 1), (1, -1), (2, 1)):
+        a, b = [i for i in range(3) if i != axis]
+        u, v = np.meshgrid(np.arange(-half[a], half[a] + 1e-9, spacing), np.arange(-half[b], half[b] + 1e-9, spacing))
+        face = np.zeros((u.size, 3))
+        face[:, a], face[:, b], face[:, axis] = u.ravel(), v.ravel(), sign * half[axis]
+        parts.append(centre + face)
+    parts.append(np.stack([tx.ravel(), ty.ravel(), np.full(tx.size, TABLE + 2 * half[2] + 0.12)], 1))
+    points = np.concatenate(parts)
+    return (points + rng.normal(0.0, 0.0003, points.shape)).astype(np.float32)
+
+
+def test_a_longer_approach_clearance_only_removes_grasps(server_url):
+    """The swept hand only grows with the clearance: never more grasps (NMS off and no cap
+    reached, so the count is that of the points with a free orientation), and under a shelf
+    the clearance matters: grasps free at 0 hit the shelf when swept 15 cm back."""
+    points = shelf_scene()
+    body = {"points": points.tolist(), "camera_position": [0.45, -0.1, 0.5], "num_centers": 1,
+            "target": {"box": SHELF_BOX}, "min_quality": 0.0, "top_k": 1000, "nms": {"translation": 0.0},
+            "table_height": TABLE, "collision_check": True, "return_point_quality": True, "array_format": "list"}
+    answers = {}
+    for clearance in (0.0, 0.05, 0.15):
+        r = post(server_url, {**body, "approach_clearance": clearance})
+        assert r.status_code == 200, r.text
+        answers[clearance] = r.json()
+    counts = [len(answers[c]["grasps"]) for c in (0.0, 0.05, 0.15)]
+    assert counts[0] >= counts[1] >= counts[2] and counts[0] < 1000, counts
+    assert post(server_url, body).json()["grasps"] == answers[0.05]["grasps"]  # the default
+
+    swept = CollisionConfig(approach_clearance=0.15)
+
+    def hits_when_swept(out: dict) -> np.ndarray:
+        positions = np.array([g["position"] for g in out["grasps"]]).reshape(-1, 3)
+        rotations = np.array([g["pose"] for g in out["grasps"]]).reshape(-1, 4, 4)[:, :3, :3]
+        cloud = np.array(out["cloud_points"])
+        inside = hand_collision_counts(positions, rotations, cloud, config=swept, table_height=TABLE) > 0
+        return inside | (hand_lowest_z(positions, rotations, config=swept) < TABLE)
+
+    assert not hits_when_swept(answers[0.15]).any()
+    assert hits_when_swept(answers[0.0]).any(), "the shelf no longer meets any grasp's approach"
+
+
 OK = [[0.1, 0.1, 0.1]]
 
 
@@ -136,6 +191,9 @@ OK = [[0.1, 0.1, 0.1]]
         ({"points": OK, "gripper": {"max_opening": -0.1}}, "gripper.max_opening", "greater than 0"),
         ({"points": OK, "camera_position": [0, 0]}, "camera_position", ""),
         ({"points": OK, "table_height": "low"}, "table_height", "number"),
+        ({"points": OK, "approach_clearance": -0.1}, "approach_clearance", "greater than or equal to 0"),
+        ({"points": OK, "approach_clearance": 0.5}, "approach_clearance", "less than or equal to 0.3"),
+        ({"points": OK, "approach_clearance": float("nan")}, "approach_clearance", "finite"),
     ],
 )
 def test_bad_input_is_a_422_naming_the_field_and_the_limit(server_url, body, field, words):

@@ -17,7 +17,11 @@ import pytest
 from conftest import free_port, start_server, stop_server
 
 from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
+from orbitgrasp.model.collision import CollisionConfig
 from orbitgrasp.service._proto import grasps_pb2, grasps_pb2_grpc
+from orbitgrasp.service.codec import options_from_query
+from orbitgrasp.service.core import DetectCall, model_arguments
+from orbitgrasp.service.grpc_server import options_from_proto
 
 OPTIONS = {"num_centers": 2, "min_quality": 0.0, "top_k": 10, "table_height": 0.05}
 
@@ -137,12 +141,31 @@ def test_grpc_bad_input_is_invalid_argument_naming_the_field(server):
             (grasps_pb2.DetectRequest(cloud=grasps_pb2.Float32Array(shape=[2, 4], data=b"\0" * 32)), "cloud.shape"),
             (grasps_pb2.DetectRequest(), "cloud.shape"),
             (grasps_pb2.DetectRequest(cloud=grasps_pb2.Float32Array(shape=[1, 3], data=np.full(3, np.nan, "<f4").tobytes())), "points"),
+            (grasps_pb2.DetectRequest(cloud=grasps_pb2.Float32Array(shape=[2, 3], data=b"\0" * 24), approach_clearance=-0.1),
+             "approach_clearance", "greater than or equal to 0"),
+            (grasps_pb2.DetectRequest(cloud=grasps_pb2.Float32Array(shape=[2, 3], data=b"\0" * 24), approach_clearance=0.5),
+             "approach_clearance", "less than or equal to 0.3"),
         ]
-        for request, field in cases:
+        for request, field, *words in cases:
             with pytest.raises(grpc.RpcError) as info:
                 stub.Detect(request, timeout=30)
             assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
             assert info.value.details().startswith(field), info.value.details()
+            assert all(w in info.value.details() for w in words), info.value.details()
+
+
+def test_grpc_and_query_options_reach_the_collision_check():
+    """approach_clearance travels from either transport (and JSON) into the CollisionConfig."""
+    cloud = grasps_pb2.Float32Array(shape=[2, 3], data=b"\0" * 24)
+    by_grpc = options_from_proto(grasps_pb2.DetectRequest(cloud=cloud, approach_clearance=0.1))
+    by_query, _ = options_from_query([("approach_clearance", "0.1"), ("gripper_palm_size", "0.05,0.2,0.06")])
+    assert by_grpc.approach_clearance == by_query.approach_clearance == 0.1
+    _, config = model_arguments(DetectCall(np.zeros((2, 3), np.float32), None, by_query))
+    assert config.collision == CollisionConfig(palm_size=(0.05, 0.2, 0.06), approach_clearance=0.1)
+    _, config = model_arguments(DetectCall(np.zeros((2, 3), np.float32), None, options_from_proto(grasps_pb2.DetectRequest())))
+    assert config.collision == CollisionConfig()  # unset: the default sweep (0.05)
+    off = options_from_proto(grasps_pb2.DetectRequest(collision_check=False, approach_clearance=0.1))
+    assert model_arguments(DetectCall(np.zeros((2, 3), np.float32), None, off))[1].collision is None
 
 
 def test_http_and_grpc_requests_share_one_forward(server, clouds):

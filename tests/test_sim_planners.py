@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import math
 
+import httpx
 import numpy as np
 import pytest
 import torch
 
 from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
 from orbitgrasp.model.cloud import PreprocessConfig
+from orbitgrasp.model.collision import CollisionConfig
 from orbitgrasp.model.detection import DetectionConfig
 from orbitgrasp.model.grasp import PANDA
 from orbitgrasp.model.orbit import table_backoff
@@ -22,6 +24,7 @@ from orbitgrasp.simulator.planners import (
     make_planner,
     service_inputs,
 )
+from orbitgrasp_client import OrbitGraspClient
 
 TABLE = 0.05
 BOX_SIZE = np.array([0.05, 0.03, 0.06])  # x, y, z extents, metres
@@ -228,6 +231,31 @@ def test_http_planner_refuses_options_the_service_lacks():
         HttpPlanner("http://127.0.0.1:9", config=DetectionConfig(nms_translation=0.02))
     with pytest.raises(ValueError):
         HttpPlanner("http://127.0.0.1:9", num_centers=100)
+    with pytest.raises(ValueError, match="collision thresholds other than approach_clearance"):
+        HttpPlanner("http://127.0.0.1:9", config=DetectionConfig(collision=CollisionConfig(margin=0.01)))
+    with pytest.raises(ValueError, match="collision thresholds"):
+        HttpPlanner("http://127.0.0.1:9",
+                    config=DetectionConfig(collision=CollisionConfig(approach_clearance=0.1, max_points=3)))
+    with pytest.raises(ValueError, match=r"approach_clearance must be <= 0\.3"):
+        HttpPlanner("http://127.0.0.1:9", config=DetectionConfig(collision=CollisionConfig(approach_clearance=0.5)))
+
+
+def test_http_planner_sends_the_approach_clearance():
+    sent = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        sent.append(request)
+        return httpx.Response(200, json={"grasps": [], "model": {"name": "m"}, "request_id": "r"})
+
+    points, _ = box_scene()
+    for collision in (CollisionConfig(approach_clearance=0.1), CollisionConfig(), None):
+        client = OrbitGraspClient(base_url="http://test", transport=httpx.MockTransport(handler))
+        with HttpPlanner("http://test", config=DetectionConfig(collision=collision), client=client) as planner:
+            assert len(planner.plan(points, CAMERA, table_height=TABLE).grasps) == 0
+    queries = [dict(r.url.params) for r in sent]
+    assert queries[0]["approach_clearance"] == "0.1" and queries[0]["collision_check"] == "true"
+    assert queries[1]["approach_clearance"] == "0.05"
+    assert "approach_clearance" not in queries[2] and queries[2]["collision_check"] == "false"
 
 
 # --------------------------------------------------------------------------- model vs service

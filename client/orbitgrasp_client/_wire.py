@@ -74,7 +74,11 @@ class DetectOptions(TypedDict, total=False):
         max_approach_angle_deg: drop approaches farther than this from straight down.
         table_height: z of the table plane; absent: fitted (else the lowest point).
         table_collision: keep the finger boxes above the table (true).
-        collision_check: drop grasps whose hand or fingers contain observed points (true).
+        collision_check: drop grasps whose hand, swept over the approach, meets the
+            observed cloud or the table (true).
+        approach_clearance: metres of approach, from the pre-grasp to the grasp, swept by
+            the collision check (0.05; 0-0.3; 0: the grasp pose only); only used with
+            ``collision_check``. A robot that approaches from 10 cm wants 0.1.
         target: ``{"box": {"lower", "upper"}}`` or ``{"indices": [...]}`` (rows of
             ``points``): grasps on that object only.
         gripper: geometry overrides (``max_opening``, ``finger_depth``, ...; Panda default).
@@ -95,6 +99,7 @@ class DetectOptions(TypedDict, total=False):
     table_height: float
     table_collision: bool
     collision_check: bool
+    approach_clearance: float
     target: Mapping[str, Any]
     gripper: Mapping[str, Any]
     return_coefficients: bool

@@ -57,6 +57,8 @@ def _parser() -> argparse.ArgumentParser:
     det.add_argument("--min-quality", type=float, default=None, help="drop grasps below this (service: 0.5)")
     det.add_argument("--table-height", type=float, default=None,
                      help="z of the table plane (service: fitted to the cloud)")
+    det.add_argument("--approach-clearance", type=float, default=None, metavar="METRES",
+                     help="approach swept by the collision check, pre-grasp to grasp (service: 0.05)")
     det.add_argument("--wire-format", choices=WIRE_FORMATS, default="auto",
                      help="request body: raw float32 (binary), JSON, or auto (binary from 1000 points)")
     det.add_argument("--json", dest="json_out", default=None, metavar="OUT",
@@ -92,6 +94,7 @@ def _detect(client: OrbitGraspClient, args: argparse.Namespace) -> None:
         min_quality=args.min_quality,
         top_k=args.top,
         table_height=args.table_height,
+        approach_clearance=args.approach_clearance,
     )
     text = response.model_dump_json(indent=2)
     if args.json_out == "-":

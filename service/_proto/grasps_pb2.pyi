@@ -74,7 +74,7 @@ class Gripper(_message.Message):
     def __init__(self, max_opening: _Optional[float] = ..., finger_depth: _Optional[float] = ..., contact_clearance: _Optional[float] = ..., finger_box: _Optional[_Iterable[float]] = ..., tip_ahead_of_tcp: _Optional[float] = ..., tcp_to_hand_origin: _Optional[float] = ..., palm_size: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class DetectRequest(_message.Message):
-    __slots__ = ("cloud", "camera_position", "workspace", "num_centers", "orbit_samples", "min_quality", "top_k", "nms", "max_approach_angle_deg", "table_height", "table_collision", "collision_check", "target", "gripper", "return_coefficients", "return_point_quality")
+    __slots__ = ("cloud", "camera_position", "workspace", "num_centers", "orbit_samples", "min_quality", "top_k", "nms", "max_approach_angle_deg", "table_height", "table_collision", "collision_check", "target", "gripper", "return_coefficients", "return_point_quality", "approach_clearance")
     CLOUD_FIELD_NUMBER: _ClassVar[int]
     CAMERA_POSITION_FIELD_NUMBER: _ClassVar[int]
     WORKSPACE_FIELD_NUMBER: _ClassVar[int]
@@ -91,6 +91,7 @@ class DetectRequest(_message.Message):
     GRIPPER_FIELD_NUMBER: _ClassVar[int]
     RETURN_COEFFICIENTS_FIELD_NUMBER: _ClassVar[int]
     RETURN_POINT_QUALITY_FIELD_NUMBER: _ClassVar[int]
+    APPROACH_CLEARANCE_FIELD_NUMBER: _ClassVar[int]
     cloud: Float32Array
     camera_position: Vec3
     workspace: Box
@@ -107,7 +108,8 @@ class DetectRequest(_message.Message):
     gripper: Gripper
     return_coefficients: bool
     return_point_quality: bool
-    def __init__(self, cloud: _Optional[_Union[Float32Array, _Mapping]] = ..., camera_position: _Optional[_Union[Vec3, _Mapping]] = ..., workspace: _Optional[_Union[Box, _Mapping]] = ..., num_centers: _Optional[int] = ..., orbit_samples: _Optional[int] = ..., min_quality: _Optional[float] = ..., top_k: _Optional[int] = ..., nms: _Optional[_Union[Nms, _Mapping]] = ..., max_approach_angle_deg: _Optional[float] = ..., table_height: _Optional[float] = ..., table_collision: _Optional[bool] = ..., collision_check: _Optional[bool] = ..., target: _Optional[_Union[Target, _Mapping]] = ..., gripper: _Optional[_Union[Gripper, _Mapping]] = ..., return_coefficients: _Optional[bool] = ..., return_point_quality: _Optional[bool] = ...) -> None: ...
+    approach_clearance: float
+    def __init__(self, cloud: _Optional[_Union[Float32Array, _Mapping]] = ..., camera_position: _Optional[_Union[Vec3, _Mapping]] = ..., workspace: _Optional[_Union[Box, _Mapping]] = ..., num_centers: _Optional[int] = ..., orbit_samples: _Optional[int] = ..., min_quality: _Optional[float] = ..., top_k: _Optional[int] = ..., nms: _Optional[_Union[Nms, _Mapping]] = ..., max_approach_angle_deg: _Optional[float] = ..., table_height: _Optional[float] = ..., table_collision: _Optional[bool] = ..., collision_check: _Optional[bool] = ..., target: _Optional[_Union[Target, _Mapping]] = ..., gripper: _Optional[_Union[Gripper, _Mapping]] = ..., return_coefficients: _Optional[bool] = ..., return_point_quality: _Optional[bool] = ..., approach_clearance: _Optional[float] = ...) -> None: ...
 
 class Grasp(_message.Message):
     __slots__ = ("pose", "position", "quaternion_xyzw", "width", "quality", "contact", "normal")
