@@ -337,8 +337,10 @@ def cloud_collision_filter(
 
     The ``config.collision.max_checks`` most probable valid orientations at or above
     ``config.min_quality`` are checked with
-    :func:`orbitgrasp.model.collision.hand_collision_counts` and, where ``table_height``
-    is known, :func:`~orbitgrasp.model.collision.hand_lowest_z` (so a point whose best
+    :func:`orbitgrasp.model.collision.hand_collision_counts` (points within
+    ``table_margin`` above a known ``table_height`` are the table's) and, where the table
+    is known and ``config.table_filter`` is on, against the table plane with
+    :func:`~orbitgrasp.model.collision.hand_lowest_z` (so a point whose best
     orientation collides can still offer its next best); every other orientation is
     dropped, unchecked. Returns the candidates and how many checked ones collided.
     """
@@ -357,7 +359,7 @@ def cloud_collision_filter(
         positions, rotations, obstacles, gripper=config.gripper, config=collision, table_height=table_height
     )
     free_np = counts <= collision.max_points
-    if table_height is not None:
+    if table_height is not None and config.table_filter:
         free_np &= hand_lowest_z(positions, rotations, gripper=config.gripper, config=collision) >= table_height
     free = torch.from_numpy(free_np)
     valid = torch.zeros_like(cand.valid).flatten()

@@ -121,7 +121,9 @@ class GraspOptions(_Strict):
         None, description="z of the table plane, metres; absent: fitted to the cloud (else the lowest point)"
     )
     table_collision: bool = Field(
-        True, description="keep finger boxes above the table (given or fitted) by backing grasps off"
+        True,
+        description="treat the table (given or fitted) as an obstacle: back grasps off until the finger boxes "
+        "clear it and, with collision_check, drop grasps whose swept hand reaches below it",
     )
     collision_check: bool = Field(
         True,

@@ -85,6 +85,10 @@ def test_a_side_grasp_whose_palm_dips_into_the_table_is_dropped() -> None:
     cand = _candidates(positions, rotations)
     out, dropped = cloud_collision_filter(cand, np.zeros((0, 3)), DetectionConfig(), table_height=0.0)
     assert dropped == 1 and out.valid[:, 0].tolist() == [False, True]
-    # Without a known table, nothing is dropped.
+    # Without a known table, or with the table filter off, nothing is dropped.
     out, dropped = cloud_collision_filter(cand, np.zeros((0, 3)), DetectionConfig(), table_height=None)
+    assert dropped == 0 and out.valid.all()
+    out, dropped = cloud_collision_filter(
+        cand, np.zeros((0, 3)), DetectionConfig(table_filter=False), table_height=0.0
+    )
     assert dropped == 0 and out.valid.all()
