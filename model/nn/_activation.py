@@ -103,10 +103,6 @@ def _times_derivative_(u: Tensor, v: Tensor, kind: str) -> Tensor:
     return u.mul_(s.mul_(v.mul_(1.0 - s).add_(1.0)))
 
 
-def _act(v: Tensor, kind: str) -> Tensor:
-    return torch.addcmul(v, v, v) if kind == "quadratic" else F.silu(v)
-
-
 class _GridMLP(torch.autograd.Function):
     """``from_g @ sigma(sigma(to_g @ y) @ w)`` that saves only ``y`` and ``w``; the two
     ``(..., G, C)`` grid tensors are recomputed in the backward pass."""
@@ -122,7 +118,7 @@ class _GridMLP(torch.autograd.Function):
         y, to_g, from_g, w = ctx.saved_tensors
         kind = ctx.kind
         v1 = torch.matmul(to_g, y)
-        g1 = _act(v1, kind)
+        g1 = prescaled_activation(v1, kind)  # out of place: v1 is needed below
         u = _times_derivative_(torch.matmul(from_g.transpose(0, 1), gz), torch.matmul(g1, w), kind)
         c = w.shape[0]
         dw = g1.reshape(-1, c).transpose(0, 1) @ u.reshape(-1, u.shape[-1])
