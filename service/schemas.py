@@ -11,6 +11,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from orbitgrasp.model.collision import CollisionConfig
+
 __all__ = [
     "Box",
     "ErrorItem",
@@ -130,7 +132,7 @@ class GraspOptions(_Strict):
         description="drop grasps whose hand, swept over the approach, meets the observed cloud or the table",
     )
     approach_clearance: float = Field(
-        0.05,
+        CollisionConfig().approach_clearance,
         ge=0.0,
         le=0.3,
         allow_inf_nan=False,

@@ -84,7 +84,7 @@ class _GridProjection(torch.autograd.Function):
     def forward(ctx, h: Tensor, to_g: Tensor, from_g: Tensor, kind: str) -> Tensor:
         ctx.save_for_backward(h, to_g, from_g)
         ctx.kind = kind
-        return torch.matmul(from_g, _act_(torch.matmul(to_g, h.to(to_g.dtype)), kind))
+        return _grid_projection_values(h, to_g, from_g, kind)
 
     @staticmethod
     def backward(ctx, gy: Tensor) -> tuple[Tensor | None, None, None, None]:
@@ -139,6 +139,10 @@ def _act_(v: Tensor, kind: str) -> Tensor:
     return v.addcmul_(v, v) if kind == "quadratic" else F.silu(v, inplace=True)
 
 
+def _grid_projection_values(h: Tensor, to_g: Tensor, from_g: Tensor, kind: str) -> Tensor:
+    return torch.matmul(from_g, _act_(torch.matmul(to_g, h.to(to_g.dtype)), kind))
+
+
 def _grid_mlp_values(y: Tensor, to_g: Tensor, from_g: Tensor, w: Tensor, kind: str) -> Tensor:
     return torch.matmul(from_g, _act_(torch.matmul(_act_(torch.matmul(to_g, y), kind), w), kind))
 
@@ -153,7 +157,7 @@ def grid_projection(h: Tensor, to_g: Tensor, from_g: Tensor, kind: str) -> Tenso
     """
     if torch.is_grad_enabled() and h.requires_grad:
         return _GridProjection.apply(h, to_g, from_g, kind)
-    return torch.matmul(from_g, _act_(torch.matmul(to_g, h.to(to_g.dtype)), kind))
+    return _grid_projection_values(h, to_g, from_g, kind)
 
 
 class SmoothLeakyReLU(nn.Module):

@@ -52,7 +52,7 @@ class _SumIntoTargets(torch.autograd.Function):
     @staticmethod
     def forward(ctx, values: Tensor, index: Tensor, num_targets: int) -> Tensor:
         ctx.save_for_backward(index)
-        return values.new_zeros(num_targets, *values.shape[1:]).index_add_(0, index, values)
+        return _index_sum(values, index, num_targets)
 
     @staticmethod
     def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:
@@ -64,6 +64,10 @@ def sum_into_targets(values: Tensor, index: Tensor, num_targets: int) -> Tensor:
     """``(E, ...)`` edge values summed into ``(num_targets, ...)`` rows by ``index`` ``(E,)``."""
     if torch.is_grad_enabled() and values.requires_grad:
         return _SumIntoTargets.apply(values, index, num_targets)
+    return _index_sum(values, index, num_targets)
+
+
+def _index_sum(values: Tensor, index: Tensor, num_targets: int) -> Tensor:
     return values.new_zeros(num_targets, *values.shape[1:]).index_add_(0, index, values)
 
 

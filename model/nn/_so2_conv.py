@@ -122,12 +122,12 @@ class SO2Convolution(nn.Module):
         """``(E, kept, C_in)[, (E, kept, C_in)] -> ((E, kept, C_out), (E, extra))``."""
         if weights is None:
             weights = self.fused_weights(x.dtype)
+        bias = self.bias_m0.to(x.dtype) if self.bias_m0 is not None else None
         if radial is not None:
             if torch.is_grad_enabled():
-                bias = self.bias_m0.to(x.dtype) if self.bias_m0 is not None else None
                 return _RadialSO2.apply(self, x, radial, bias, *weights)
             x = x.mul_(radial)
-        return self._blocks(x, weights, self.bias_m0.to(x.dtype) if self.bias_m0 is not None else None)
+        return self._blocks(x, weights, bias)
 
     def _blocks(self, x: Tensor, weights: list[Tensor], bias: Tensor | None) -> tuple[Tensor, Tensor]:
         e = x.shape[0]
