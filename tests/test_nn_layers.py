@@ -374,10 +374,12 @@ def test_feed_forward_without_grid_mlp(dtype):
     assert_equivariant(layer, [(_features(5, 3, 6), sh_rep(3, -2))], sh_rep(3, -2), dtype=dtype)
 
 
+@pytest.mark.parametrize("block_rows", [None, 4])
 @pytest.mark.parametrize("kind", ["quadratic", "silu"])
-def test_grid_projection_recomputes_the_grid_with_exact_gradients(kind: str) -> None:
+def test_grid_projection_recomputes_the_grid_with_exact_gradients(kind: str, block_rows) -> None:
     """The memory-saving grid activation: same values as the plain chain, gradients that
-    pass gradcheck (float64), and nothing of grid size saved for the backward pass."""
+    pass gradcheck (float64), and nothing of grid size saved for the backward pass; the
+    same in blocks of rows (6 rows in blocks of 4: one full block and a partial one)."""
     from orbitgrasp.model.nn._activation import grid_projection, prescaled_activation
 
     torch.manual_seed(0)
@@ -385,18 +387,20 @@ def test_grid_projection_recomputes_the_grid_with_exact_gradients(kind: str) -> 
     from_g = torch.randn(14, 35, dtype=torch.float64)
     h = torch.randn(6, 14, 5, dtype=torch.float64, requires_grad=True)
     plain = from_g @ prescaled_activation(to_g @ h, kind)
-    torch.testing.assert_close(grid_projection(h, to_g, from_g, kind), plain)
+    opts = {"block_rows": block_rows}
+    torch.testing.assert_close(grid_projection(h, to_g, from_g, kind, **opts), plain)
     with torch.no_grad():
-        torch.testing.assert_close(grid_projection(h, to_g, from_g, kind), plain)
-    assert torch.autograd.gradcheck(lambda x: grid_projection(x, to_g, from_g, kind), (h,))
+        torch.testing.assert_close(grid_projection(h, to_g, from_g, kind, **opts), plain)
+    assert torch.autograd.gradcheck(lambda x: grid_projection(x, to_g, from_g, kind, **opts), (h,))
     saved: list[torch.Size] = []
     with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.shape) or t, lambda t: t):
-        grid_projection(h, to_g, from_g, kind).sum().backward()
+        grid_projection(h, to_g, from_g, kind, **opts).sum().backward()
     assert torch.Size([6, 35, 5]) not in saved and torch.Size([6, 14, 5]) in saved
 
 
+@pytest.mark.parametrize("block_rows", [None, 3])
 @pytest.mark.parametrize("kind", ["quadratic", "silu"])
-def test_grid_mlp_recomputes_both_grids_with_exact_gradients(kind: str) -> None:
+def test_grid_mlp_recomputes_both_grids_with_exact_gradients(kind: str, block_rows) -> None:
     from orbitgrasp.model.nn._activation import grid_mlp, prescaled_activation
 
     torch.manual_seed(1)
@@ -405,12 +409,57 @@ def test_grid_mlp_recomputes_both_grids_with_exact_gradients(kind: str) -> None:
     y = torch.randn(4, 9, 6, dtype=torch.float64, requires_grad=True)
     w = torch.randn(6, 6, dtype=torch.float64, requires_grad=True)
     plain = from_g @ prescaled_activation(prescaled_activation(to_g @ y, kind) @ w, kind)
-    torch.testing.assert_close(grid_mlp(y, to_g, from_g, w, kind), plain)
-    assert torch.autograd.gradcheck(lambda a, b: grid_mlp(a, to_g, from_g, b, kind), (y, w))
+    opts = {"block_rows": block_rows}
+    torch.testing.assert_close(grid_mlp(y, to_g, from_g, w, kind, **opts), plain)
+    with torch.no_grad():
+        torch.testing.assert_close(grid_mlp(y, to_g, from_g, w, kind, **opts), plain)
+    assert torch.autograd.gradcheck(lambda a, b: grid_mlp(a, to_g, from_g, b, kind, **opts), (y, w))
     saved: list[torch.Size] = []
     with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(t.shape) or t, lambda t: t):
-        grid_mlp(y, to_g, from_g, w, kind).sum().backward()
+        grid_mlp(y, to_g, from_g, w, kind, **opts).sum().backward()
     assert torch.Size([4, 20, 6]) not in saved
+
+
+@pytest.mark.parametrize("same", [True, False])
+def test_edge_gather_and_sum_have_exact_gradients(same: bool) -> None:
+    """The attention's custom gather (source | target features per edge) and its sum into
+    the targets: the plain indexing values, and gradients that pass gradcheck (float64),
+    for one node set (a block within a level) and for two (a sampling block)."""
+    from orbitgrasp.model.nn._attention import gather_pair, sum_into_targets
+
+    torch.manual_seed(5)
+    x_src = torch.randn(7, 4, 3, dtype=torch.float64, requires_grad=True)
+    x_dst = x_src if same else torch.randn(5, 4, 3, dtype=torch.float64, requires_grad=True)
+    src = torch.randint(0, 7, (11,))
+    dst = torch.sort(torch.randint(0, x_dst.shape[0], (11,))).values
+    plain = torch.cat([x_src[src], x_dst[dst]], -1)
+    torch.testing.assert_close(gather_pair(x_src, x_dst, src, dst), plain)
+    if same:
+        assert torch.autograd.gradcheck(lambda a: gather_pair(a, a, src, dst), (x_src,))
+    else:
+        assert torch.autograd.gradcheck(lambda a, b: gather_pair(a, b, src, dst), (x_src, x_dst))
+    values = torch.randn(11, 4, 6, dtype=torch.float64, requires_grad=True)
+    n = x_dst.shape[0]
+    expected = torch.zeros(n, 4, 6, dtype=torch.float64).index_add(0, dst, values)
+    torch.testing.assert_close(sum_into_targets(values, dst, n), expected)
+    assert torch.autograd.gradcheck(lambda v: sum_into_targets(v, dst, n), (values,))
+
+
+@pytest.mark.parametrize("extra, bias", [(2, True), (0, True), (0, False)])
+def test_so2_convolution_without_radial_weights_has_exact_gradients(extra: int, bias: bool) -> None:
+    """The hand-written backward pass of the plain SO(2) convolution (the attention's second
+    one), with and without extra invariants and bias: gradcheck in float64, and the same
+    values with and without gradients."""
+    torch.manual_seed(3)
+    conv = SO2Convolution(3, 2, 3, 4, extra_m0_channels=extra, bias=bias).double()
+    x = torch.randn(6, conv.layout.num_kept, 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a, *params: conv(a), (x, *conv.parameters()))
+    with torch.no_grad():
+        y_ng, extra_ng = conv(x.clone())
+    y, extra_out = conv(x)
+    torch.testing.assert_close(y, y_ng)
+    torch.testing.assert_close(extra_out, extra_ng)
+    assert extra_out.shape == (6, extra)
 
 
 def test_so2_convolution_with_radial_weights_has_exact_gradients() -> None:

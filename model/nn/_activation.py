@@ -31,6 +31,7 @@ __all__ = [
     "SeparableS2Activation",
     "SmoothLeakyReLU",
     "grid_activation",
+    "grid_block_rows",
     "grid_mlp",
     "grid_projection",
     "prescale",
@@ -76,22 +77,52 @@ def prescaled_activation(v: Tensor, kind: str) -> Tensor:
     return grid_activation(v, kind)
 
 
+#: Bytes of one block of sphere-grid values: the grid maps and activations run block by block
+#: over the leading rows so that each block's ``(rows, G, C)`` grid tensor stays in the
+#: 2 MiB per-core L2 cache of the project's CPU. On a 4,160-edge chunk of ``l3m2`` (grid
+#: ``35 x 64``) this took the edge activation's forward from 7.4 to 5.8 ms and its backward
+#: from 30 to 10 ms (2 threads): the same arithmetic, without the trips to memory.
+GRID_BLOCK_BYTES = 2 << 20
+
+
+def grid_block_rows(grid_points: int, channels: int, dtype: torch.dtype) -> int:
+    """Leading rows per block so that ``(rows, grid_points, channels)`` fits :data:`GRID_BLOCK_BYTES`."""
+    itemsize = torch.empty((), dtype=dtype).element_size()
+    return max(1, GRID_BLOCK_BYTES // max(1, grid_points * channels * itemsize))
+
+
+def _row_blocks(rows: int, step: int):
+    return ((a, min(a + step, rows)) for a in range(0, rows, step))
+
+
 class _GridProjection(torch.autograd.Function):
     """``from_g @ sigma(to_g @ h)`` that saves only ``h``: the ``(..., G, C)`` grid values are
-    recomputed in the backward pass (one small matmul) instead of being stored."""
+    recomputed in the backward pass (block by block, like the forward) instead of being stored."""
 
     @staticmethod
-    def forward(ctx, h: Tensor, to_g: Tensor, from_g: Tensor, kind: str) -> Tensor:
+    def forward(ctx, h: Tensor, to_g: Tensor, from_g: Tensor, kind: str, rows: int | None) -> Tensor:
         ctx.save_for_backward(h, to_g, from_g)
-        ctx.kind = kind
-        return _grid_projection_values(h, to_g, from_g, kind)
+        ctx.kind, ctx.rows = kind, rows
+        return _grid_projection_values(h, to_g, from_g, kind, rows)
 
     @staticmethod
-    def backward(ctx, gy: Tensor) -> tuple[Tensor | None, None, None, None]:
+    def backward(ctx, gy: Tensor) -> tuple[Tensor | None, None, None, None, None]:
         h, to_g, from_g = ctx.saved_tensors
-        v = torch.matmul(to_g, h.to(to_g.dtype))
-        u = _times_derivative_(torch.matmul(from_g.transpose(0, 1), gy.to(to_g.dtype)), v, ctx.kind)
-        return torch.matmul(to_g.transpose(0, 1), u).to(h.dtype), None, None, None
+        gd = to_g.dtype
+        h3, gy3 = _rows3(h), _rows3(gy)
+        gh = h.new_empty(h.shape)  # contiguous, so that gh3 is a view
+        gh3 = _rows3(gh)
+        step = ctx.rows or grid_block_rows(to_g.shape[0], h3.shape[-1], gd)
+        for a, b in _row_blocks(h3.shape[0], step):
+            v = torch.matmul(to_g, h3[a:b].to(gd))
+            u = _times_derivative_(torch.matmul(from_g.transpose(0, 1), gy3[a:b].to(gd)), v, ctx.kind)
+            gh3[a:b] = torch.matmul(to_g.transpose(0, 1), u)
+        return gh, None, None, None, None
+
+
+def _rows3(x: Tensor) -> Tensor:
+    """``(..., n, C)`` as ``(rows, n, C)``."""
+    return x.reshape(-1, *x.shape[-2:])
 
 
 def _times_derivative_(u: Tensor, v: Tensor, kind: str) -> Tensor:
@@ -105,59 +136,95 @@ def _times_derivative_(u: Tensor, v: Tensor, kind: str) -> Tensor:
 
 class _GridMLP(torch.autograd.Function):
     """``from_g @ sigma(sigma(to_g @ y) @ w)`` that saves only ``y`` and ``w``; the two
-    ``(..., G, C)`` grid tensors are recomputed in the backward pass."""
+    ``(..., G, C)`` grid tensors are recomputed in the backward pass, block by block."""
 
     @staticmethod
-    def forward(ctx, y: Tensor, to_g: Tensor, from_g: Tensor, w: Tensor, kind: str) -> Tensor:
+    def forward(ctx, y: Tensor, to_g: Tensor, from_g: Tensor, w: Tensor, kind: str, rows: int | None) -> Tensor:
         ctx.save_for_backward(y, to_g, from_g, w)
-        ctx.kind = kind
-        return _grid_mlp_values(y, to_g, from_g, w, kind)
+        ctx.kind, ctx.rows = kind, rows
+        return _grid_mlp_values(y, to_g, from_g, w, kind, rows)
 
     @staticmethod
-    def backward(ctx, gz: Tensor) -> tuple[Tensor, None, None, Tensor, None]:
+    def backward(ctx, gz: Tensor) -> tuple[Tensor, None, None, Tensor | None, None, None]:
         y, to_g, from_g, w = ctx.saved_tensors
         kind = ctx.kind
-        v1 = torch.matmul(to_g, y)
-        g1 = prescaled_activation(v1, kind)  # out of place: v1 is needed below
-        u = _times_derivative_(torch.matmul(from_g.transpose(0, 1), gz), torch.matmul(g1, w), kind)
+        y3, gz3 = _rows3(y), _rows3(gz)
         c = w.shape[0]
-        dw = g1.reshape(-1, c).transpose(0, 1) @ u.reshape(-1, u.shape[-1])
-        u = _times_derivative_(torch.matmul(u, w.transpose(0, 1)), v1, kind)
-        return torch.matmul(to_g.transpose(0, 1), u), None, None, dw, None
+        # the weight gradient sums over every block: accumulated in float32 at least
+        acc = torch.promote_types(w.dtype, torch.float32)
+        dw = w.new_zeros(w.shape, dtype=acc) if ctx.needs_input_grad[3] else None
+        gy = y.new_empty(y.shape)
+        gy3 = _rows3(gy)
+        step = ctx.rows or grid_block_rows(max(to_g.shape[0], c), c, y.dtype)
+        for a, b in _row_blocks(y3.shape[0], step):
+            v1 = torch.matmul(to_g, y3[a:b])
+            g1 = prescaled_activation(v1, kind)  # out of place: v1 is needed below
+            u = _times_derivative_(torch.matmul(from_g.transpose(0, 1), gz3[a:b]), torch.matmul(g1, w), kind)
+            if dw is not None:
+                part = g1.reshape(-1, c).transpose(0, 1) @ u.reshape(-1, u.shape[-1])
+                dw += part if part.dtype == acc else part.to(acc)
+            u = _times_derivative_(torch.matmul(u, w.transpose(0, 1)), v1, kind)
+            gy3[a:b] = torch.matmul(to_g.transpose(0, 1), u)
+        return gy, None, None, (dw.to(w.dtype) if dw is not None else None), None, None
 
 
-def grid_mlp(y: Tensor, to_g: Tensor, from_g: Tensor, w: Tensor, kind: str) -> Tensor:
+def grid_mlp(
+    y: Tensor, to_g: Tensor, from_g: Tensor, w: Tensor, kind: str, *, block_rows: int | None = None
+) -> Tensor:
     """``from_g @ sigma(sigma(to_g @ y) @ w)`` for ``y`` ``(..., n, C)``, ``to_g`` ``(G, n)`` and
     ``w`` ``(C, C)`` prescaled (see :func:`prescaled_activation`), ``from_g`` ``(n, G)``; with
-    gradients only ``y`` and ``w`` are kept for the backward pass."""
+    gradients only ``y`` and ``w`` are kept for the backward pass. Computed in blocks of
+    ``block_rows`` leading rows (default: :func:`grid_block_rows`), forward and backward.
+    """
     if torch.is_grad_enabled() and (y.requires_grad or w.requires_grad):
-        return _GridMLP.apply(y, to_g, from_g, w, kind)
-    return _grid_mlp_values(y, to_g, from_g, w, kind)
+        return _GridMLP.apply(y, to_g, from_g, w, kind, block_rows)
+    return _grid_mlp_values(y, to_g, from_g, w, kind, block_rows)
 
 
 def _act_(v: Tensor, kind: str) -> Tensor:
     return v.addcmul_(v, v) if kind == "quadratic" else F.silu(v, inplace=True)
 
 
-def _grid_projection_values(h: Tensor, to_g: Tensor, from_g: Tensor, kind: str) -> Tensor:
-    return torch.matmul(from_g, _act_(torch.matmul(to_g, h.to(to_g.dtype)), kind))
+def _grid_projection_values(
+    h: Tensor, to_g: Tensor, from_g: Tensor, kind: str, rows: int | None = None
+) -> Tensor:
+    gd = to_g.dtype
+    h3 = _rows3(h)
+    out = h.new_empty(*h.shape[:-2], from_g.shape[0], h.shape[-1], dtype=gd)
+    out3 = _rows3(out)  # a view: the returned tensor is the base, which callers may edit in place
+    step = rows or grid_block_rows(to_g.shape[0], h3.shape[-1], gd)
+    for a, b in _row_blocks(h3.shape[0], step):
+        torch.matmul(from_g, _act_(torch.matmul(to_g, h3[a:b].to(gd)), kind), out=out3[a:b])
+    return out
 
 
-def _grid_mlp_values(y: Tensor, to_g: Tensor, from_g: Tensor, w: Tensor, kind: str) -> Tensor:
-    return torch.matmul(from_g, _act_(torch.matmul(_act_(torch.matmul(to_g, y), kind), w), kind))
+def _grid_mlp_values(
+    y: Tensor, to_g: Tensor, from_g: Tensor, w: Tensor, kind: str, rows: int | None = None
+) -> Tensor:
+    y3 = _rows3(y)
+    out = y.new_empty(*y.shape[:-2], from_g.shape[0], w.shape[1])
+    out3 = _rows3(out)
+    step = rows or grid_block_rows(max(to_g.shape[0], w.shape[0]), w.shape[0], y.dtype)
+    for a, b in _row_blocks(y3.shape[0], step):
+        v = _act_(torch.matmul(_act_(torch.matmul(to_g, y3[a:b]), kind), w), kind)
+        torch.matmul(from_g, v, out=out3[a:b])
+    return out
 
 
-def grid_projection(h: Tensor, to_g: Tensor, from_g: Tensor, kind: str) -> Tensor:
+def grid_projection(
+    h: Tensor, to_g: Tensor, from_g: Tensor, kind: str, *, block_rows: int | None = None
+) -> Tensor:
     """``from_g @ sigma(to_g @ h)`` for ``h`` ``(..., n, C)``, ``to_g`` ``(G, n)`` (prescaled,
     see :func:`prescaled_activation`), ``from_g`` ``(n_out, G)``; in ``to_g``'s dtype.
 
     With gradients it keeps only ``h`` for the backward pass (the grid values, ``G / n``
     times larger and in float32, are recomputed), which is what bounds the training
-    memory of the edge activations.
+    memory of the edge activations. Computed in blocks of ``block_rows`` leading rows
+    (default: :func:`grid_block_rows`), forward and backward.
     """
     if torch.is_grad_enabled() and h.requires_grad:
-        return _GridProjection.apply(h, to_g, from_g, kind)
-    return _grid_projection_values(h, to_g, from_g, kind)
+        return _GridProjection.apply(h, to_g, from_g, kind, block_rows)
+    return _grid_projection_values(h, to_g, from_g, kind, block_rows)
 
 
 class SmoothLeakyReLU(nn.Module):

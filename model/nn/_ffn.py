@@ -33,10 +33,6 @@ from ._linear import SO3Linear
 __all__ = ["GridFeedForward"]
 
 
-#: Nodes per grid chunk in inference (bounds the ``(N, G, H)`` temporaries).
-NODE_CHUNK = 512
-
-
 class GridFeedForward(nn.Module):
     """See the module doc."""
 
@@ -73,16 +69,8 @@ class GridFeedForward(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         cd = self.grid_dtype or x.dtype
-        y = self.linear_in(x).to(cd)
-        if torch.is_grad_enabled() or y.shape[0] <= NODE_CHUNK:
-            z = self._grid(y, x.dtype)
-        else:  # inference: bound the (N, G, H) grid temporaries
-            z = torch.cat(
-                [
-                    self._grid(y[i : i + NODE_CHUNK], x.dtype)
-                    for i in range(0, y.shape[0], NODE_CHUNK)
-                ]
-            )
+        # the grid functions run in node blocks: the (N, G, H) grid values never exist whole
+        z = self._grid(self.linear_in(x).to(cd), x.dtype)
         z[..., 0, :] = F.silu(self.scalar(x[..., 0, :]))  # l = 0 comes from the scalar path
         return self.linear_out(z)
 

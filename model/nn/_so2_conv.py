@@ -32,38 +32,46 @@ from ._layout import EdgeLayout
 __all__ = ["SO2Convolution"]
 
 
-class _RadialSO2(torch.autograd.Function):
-    """``SO2Convolution`` of ``x * radial`` that keeps ``x`` and ``radial`` for the backward
-    pass but not their product (recomputed there: one elementwise pass, against a stored
-    copy of ``(E, kept, C_in)`` per order)."""
+class _SO2Function(torch.autograd.Function):
+    """``SO2Convolution`` of ``x`` or of ``x * radial`` with a hand-written backward pass.
+
+    It keeps ``x`` and ``radial`` but not their product (recomputed in the backward pass:
+    one elementwise pass, against a stored copy of ``(E, kept, C_in)``), and it writes each
+    order's matmul straight into its rows of the output (forward) and of the input gradient
+    (backward), where autograd would keep per-order slices and concatenate them.
+    """
 
     @staticmethod
-    def forward(ctx, conv: SO2Convolution, x: Tensor, radial: Tensor, bias: Tensor | None, *weights: Tensor):
+    def forward(ctx, conv: SO2Convolution, x: Tensor, radial: Tensor | None, bias: Tensor | None, *weights: Tensor):
         ctx.conv = conv
-        ctx.has_bias = bias is not None
-        ctx.save_for_backward(x, radial, *weights)
-        return conv._blocks(x * radial, list(weights), bias)
+        ctx.has_bias, ctx.has_radial = bias is not None, radial is not None
+        ctx.save_for_backward(x, *([radial] if radial is not None else []), *weights)
+        return conv._blocks(x * radial if radial is not None else x, list(weights), bias)
 
     @staticmethod
     def backward(ctx, gy: Tensor | None, gextra: Tensor | None):
-        x, radial, *weights = ctx.saved_tensors
+        saved = ctx.saved_tensors
+        x, radial = saved[0], (saved[1] if ctx.has_radial else None)
+        weights = saved[2 if ctx.has_radial else 1 :]
         conv: SO2Convolution = ctx.conv
         e, n0, c_out = x.shape[0], conv.lmax + 1, conv.out_channels
         offs = conv.layout.block_offsets
-        xr = x * radial
+        xr = x * radial if radial is not None else x
         if gy is None:
             gy = x.new_zeros(e, x.shape[1], c_out)
         g0 = gy[:, :n0].reshape(e, -1)
         if conv.extra:
             g0 = torch.cat([g0, gextra if gextra is not None else g0.new_zeros(e, conv.extra)], 1)
-        grads = [xr[:, : offs[1]].reshape(e, -1).transpose(0, 1) @ g0]
-        gx = [(g0 @ weights[0].transpose(0, 1)).view(e, n0, -1)]
-        for i, w in enumerate(weights[1:], start=1):
-            gi = gy[:, offs[i] : offs[i + 1]].reshape(e, -1)
-            grads.append(xr[:, offs[i] : offs[i + 1]].reshape(e, -1).transpose(0, 1) @ gi)
-            gx.append((gi @ w.transpose(0, 1)).view(e, offs[i + 1] - offs[i], -1))
-        gxr = torch.cat(gx, 1)
+        gxr = torch.empty_like(x)
+        grads = []
+        for i, w in enumerate(weights):
+            a, b = offs[i], offs[i + 1]
+            gi = g0 if i == 0 else gy[:, a:b].reshape(e, -1)
+            grads.append(xr[:, a:b].reshape(e, -1).transpose(0, 1) @ gi)
+            torch.mm(gi, w.transpose(0, 1), out=gxr[:, a:b].view(e, -1))
         gbias = g0.sum(0) if ctx.has_bias else None
+        if radial is None:
+            return None, gxr, None, gbias, *grads
         return None, gxr * radial, gxr * x, gbias, *grads
 
 
@@ -123,24 +131,32 @@ class SO2Convolution(nn.Module):
         if weights is None:
             weights = self.fused_weights(x.dtype)
         bias = self.bias_m0.to(x.dtype) if self.bias_m0 is not None else None
-        if radial is not None:
-            if torch.is_grad_enabled():
-                return _RadialSO2.apply(self, x, radial, bias, *weights)
-            x = x.mul_(radial)
-        return self._blocks(x, weights, bias)
+        if torch.is_grad_enabled():
+            return _SO2Function.apply(self, x, radial, bias, *weights)
+        return self._blocks(x.mul_(radial) if radial is not None else x, weights, bias)
 
     def _blocks(self, x: Tensor, weights: list[Tensor], bias: Tensor | None) -> tuple[Tensor, Tensor]:
+        """The per-order matmuls, each written into its rows of ``y`` (no autograd: its callers
+        run it without gradients or inside :class:`_SO2Function`)."""
         e = x.shape[0]
         offs = self.layout.block_offsets
         n0 = self.lmax + 1
-        c_out = self.out_channels
+        y = x.new_empty(e, x.shape[1], self.out_channels)
         x0 = x[:, : offs[1]].reshape(e, -1)
-        y0 = torch.addmm(bias, x0, weights[0]) if bias is not None else x0 @ weights[0]
-        blocks = [y0[:, : n0 * c_out].reshape(e, n0, c_out)]
+        if self.extra:
+            y0 = torch.addmm(bias, x0, weights[0]) if bias is not None else x0 @ weights[0]
+            y[:, :n0] = y0[:, : n0 * self.out_channels].view(e, n0, -1)
+            extra = y0[:, n0 * self.out_channels :]
+        else:
+            out0 = y[:, :n0].view(e, -1)
+            if bias is not None:
+                torch.addmm(bias, x0, weights[0], out=out0)
+            else:
+                torch.mm(x0, weights[0], out=out0)
+            extra = x.new_empty(e, 0)
         for i, w in enumerate(weights[1:], start=1):
-            blocks.append((x[:, offs[i] : offs[i + 1]].reshape(e, -1) @ w).reshape(e, -1, c_out))
-        y = torch.cat(blocks, dim=1) if len(blocks) > 1 else blocks[0]
-        return y, y0[:, n0 * c_out :]
+            torch.mm(x[:, offs[i] : offs[i + 1]].reshape(e, -1), w, out=y[:, offs[i] : offs[i + 1]].view(e, -1))
+        return y, extra
 
     def flops(self, edges: int) -> int:
         """Matmul FLOPs of one forward over ``edges`` edges (structured, as computed)."""
