@@ -203,13 +203,12 @@ def so2_component(preset: str, points: int, *, device: str, dtype: str, repeat: 
                 msg = torch.bmm(
                     wig[e0:e1], torch.cat([x.index_select(0, src), x.index_select(0, dst)], -1)
                 )
-                rad = att._radial_weights(rbf[e0:e1], prep).view(e1 - e0, lay.num_kept, -1)
-                att.conv1(msg, rad, prep["w1"])
+                att.conv1(msg, att._radial_weights(rbf[e0:e1], prep), prep["w1"])
 
         full = wigner_D(edge_frames(edges.vectors), cfg.lmax).to(cd)
         conv = att.conv1
         kept = torch.tensor(lay.kept_index, device=dev)
-        rad_full = att._radial_weights(att.rbf(edges.length).to(cd), prep).view(
+        rad_full = att._radial_weights(att.rbf(edges.length).to(cd), prep).values().view(
             -1, lay.num_kept, 2 * cfg.sphere_channels
         )
         w0 = conv.weight_m0.to(cd)

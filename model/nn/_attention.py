@@ -36,7 +36,7 @@ from ._graph import EdgeSet
 from ._layout import EdgeLayout, edge_wigner
 from ._linear import SO3Linear
 from ._radial import GaussianBasis, RadialMLP
-from ._so2_conv import SO2Convolution
+from ._so2_conv import RadialLayer, SO2Convolution
 
 __all__ = ["EquivariantGraphAttention"]
 
@@ -200,12 +200,14 @@ class EquivariantGraphAttention(nn.Module):
             "grid": (act_to, act_from),
         }
 
-    def _radial_weights(self, rbf: Tensor, prep: dict) -> Tensor:
+    def _radial_weights(self, rbf: Tensor, prep: dict) -> RadialLayer:
+        """The radial MLP up to its last layer, which ``conv1`` applies (``(E, kept * 2C)``
+        weights that, with gradients, are recomputed rather than stored)."""
         h = F.linear(rbf, *prep["l1"])
         h = F.silu(F.layer_norm(h, (h.shape[-1],), *prep["n1"], eps=self.radial.net[1].eps))
         h = F.linear(h, *prep["l2"])
         h = F.silu(F.layer_norm(h, (h.shape[-1],), *prep["n2"], eps=self.radial.net[4].eps))
-        return F.linear(h, *prep["l3"])
+        return RadialLayer(h, *prep["l3"])
 
     def forward(self, x_src: Tensor, x_dst: Tensor, edges: EdgeSet) -> Tensor:
         out_dtype = x_dst.dtype
@@ -254,8 +256,7 @@ class EquivariantGraphAttention(nn.Module):
         msg = torch.bmm(d, msg)  # (E, kept, 2C)
         # 2. SO(2) convolution with radial weights.
         rbf = rbf_all[e0:e1] if rbf_all is not None else self.rbf(pad.length[e0:e1]).to(msg.dtype)
-        rad = self._radial_weights(rbf, prep).view(e, self.layout.num_kept, -1)
-        hidden, extra = self.conv1(msg, rad, prep["w1"])
+        hidden, extra = self.conv1(msg, self._radial_weights(rbf, prep), prep["w1"])
         alpha = extra[:, : self.heads * self.alpha_channels].reshape(
             e, self.heads, self.alpha_channels
         )

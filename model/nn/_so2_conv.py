@@ -23,39 +23,56 @@ FLOPs, against ``2 kept^2 C_in C_out`` for a dense map on the kept coefficients.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
 
 from ._layout import EdgeLayout
 
-__all__ = ["SO2Convolution"]
+__all__ = ["RadialLayer", "SO2Convolution"]
+
+
+class RadialLayer(NamedTuple):
+    """The last linear layer of a radial MLP, applied inside :class:`SO2Convolution`:
+    ``radial = hidden @ weight.T + bias``, viewed as ``(E, kept, C_in)``. With gradients only
+    ``hidden`` ``(E, H)`` is kept, not the ``(E, kept * C_in)`` radial weights."""
+
+    hidden: Tensor
+    weight: Tensor
+    bias: Tensor
+
+    def values(self) -> Tensor:
+        """The radial weights, flat: ``(E, kept * C_in)``."""
+        return torch.addmm(self.bias, self.hidden, self.weight.transpose(0, 1))
 
 
 class _SO2Function(torch.autograd.Function):
-    """``SO2Convolution`` of ``x`` or of ``x * radial`` with a hand-written backward pass.
+    """``SO2Convolution`` of ``x``, of ``x * radial`` or of ``x * layer.radial()`` with a
+    hand-written backward pass.
 
-    It keeps ``x`` and ``radial`` but not their product (recomputed in the backward pass:
-    one elementwise pass, against a stored copy of ``(E, kept, C_in)``), and it writes each
-    order's matmul straight into its rows of the output (forward) and of the input gradient
-    (backward), where autograd would keep per-order slices and concatenate them.
+    It keeps ``x`` and ``radial`` (or the radial layer's input) but not their product
+    (recomputed in the backward pass: one elementwise pass, against a stored copy of
+    ``(E, kept, C_in)``), and it writes each order's matmul straight into its rows of the
+    output (forward) and of the input gradient (backward), where autograd would keep
+    per-order slices and concatenate them.
     """
 
     @staticmethod
-    def forward(ctx, conv: SO2Convolution, x: Tensor, radial: Tensor | None, bias: Tensor | None, *weights: Tensor):
-        ctx.conv = conv
-        ctx.has_bias, ctx.has_radial = bias is not None, radial is not None
-        ctx.save_for_backward(x, *([radial] if radial is not None else []), *weights)
-        return conv._blocks(x * radial if radial is not None else x, list(weights), bias)
+    def forward(ctx, conv: SO2Convolution, mode: str, x: Tensor, bias: Tensor | None, n_weights: int, *rest: Tensor):
+        weights, radial_args = list(rest[:n_weights]), rest[n_weights:]
+        ctx.conv, ctx.mode, ctx.n_weights, ctx.has_bias = conv, mode, n_weights, bias is not None
+        ctx.save_for_backward(x, *weights, *radial_args)
+        return conv._blocks(x * _radial(mode, radial_args, x) if mode != "none" else x, weights, bias)
 
     @staticmethod
     def backward(ctx, gy: Tensor | None, gextra: Tensor | None):
-        saved = ctx.saved_tensors
-        x, radial = saved[0], (saved[1] if ctx.has_radial else None)
-        weights = saved[2 if ctx.has_radial else 1 :]
+        x, *rest = ctx.saved_tensors
+        weights, radial_args = rest[: ctx.n_weights], rest[ctx.n_weights :]
         conv: SO2Convolution = ctx.conv
         e, n0, c_out = x.shape[0], conv.lmax + 1, conv.out_channels
         offs = conv.layout.block_offsets
+        radial = _radial(ctx.mode, radial_args, x) if ctx.mode != "none" else None
         xr = x * radial if radial is not None else x
         if gy is None:
             gy = x.new_zeros(e, x.shape[1], c_out)
@@ -70,9 +87,21 @@ class _SO2Function(torch.autograd.Function):
             grads.append(xr[:, a:b].reshape(e, -1).transpose(0, 1) @ gi)
             torch.mm(gi, w.transpose(0, 1), out=gxr[:, a:b].view(e, -1))
         gbias = g0.sum(0) if ctx.has_bias else None
+        head = (None, None)
         if radial is None:
-            return None, gxr, None, gbias, *grads
-        return None, gxr * radial, gxr * x, gbias, *grads
+            return *head, gxr, gbias, None, *grads
+        g_radial = gxr * x
+        gx = gxr.mul_(radial)
+        if ctx.mode == "tensor":
+            return *head, gx, gbias, None, *grads, g_radial
+        hidden, weight, _ = radial_args
+        g_radial = g_radial.view(e, -1)
+        g_hidden = g_radial @ weight
+        return *head, gx, gbias, None, *grads, g_hidden, g_radial.transpose(0, 1) @ hidden, g_radial.sum(0)
+
+
+def _radial(mode: str, args: tuple[Tensor, ...], x: Tensor) -> Tensor:
+    return args[0] if mode == "tensor" else RadialLayer(*args).values().view_as(x)
 
 
 class SO2Convolution(nn.Module):
@@ -125,14 +154,30 @@ class SO2Convolution(nn.Module):
         return out
 
     def forward(
-        self, x: Tensor, radial: Tensor | None = None, weights: list[Tensor] | None = None
+        self,
+        x: Tensor,
+        radial: Tensor | RadialLayer | None = None,
+        weights: list[Tensor] | None = None,
     ) -> tuple[Tensor, Tensor]:
-        """``(E, kept, C_in)[, (E, kept, C_in)] -> ((E, kept, C_out), (E, extra))``."""
+        """``(E, kept, C_in)`` -> ``((E, kept, C_out), (E, extra))``.
+
+        ``radial``: per-edge weights ``(E, kept, C_in)`` multiplying ``x`` first, or the
+        :class:`RadialLayer` that makes them (then, with gradients, they are never stored).
+        Without gradients ``x`` is overwritten by the product.
+        """
         if weights is None:
             weights = self.fused_weights(x.dtype)
         bias = self.bias_m0.to(x.dtype) if self.bias_m0 is not None else None
         if torch.is_grad_enabled():
-            return _SO2Function.apply(self, x, radial, bias, *weights)
+            if radial is None:
+                mode, args = "none", ()
+            elif isinstance(radial, RadialLayer):
+                mode, args = "layer", tuple(radial)
+            else:
+                mode, args = "tensor", (radial,)
+            return _SO2Function.apply(self, mode, x, bias, len(weights), *weights, *args)
+        if isinstance(radial, RadialLayer):
+            radial = radial.values().view_as(x)
         return self._blocks(x.mul_(radial) if radial is not None else x, weights, bias)
 
     def _blocks(self, x: Tensor, weights: list[Tensor], bias: Tensor | None) -> tuple[Tensor, Tensor]:
