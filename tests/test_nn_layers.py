@@ -421,28 +421,35 @@ def test_grid_mlp_recomputes_both_grids_with_exact_gradients(kind: str, block_ro
 
 
 @pytest.mark.parametrize("same", [True, False])
-def test_edge_gather_and_sum_have_exact_gradients(same: bool) -> None:
-    """The attention's custom gather (source | target features per edge) and its sum into
-    the targets: the plain indexing values, and gradients that pass gradcheck (float64),
-    for one node set (a block within a level) and for two (a sampling block)."""
-    from orbitgrasp.model.nn._attention import gather_pair, sum_into_targets
+def test_edge_messages_and_aggregate_have_exact_gradients(same: bool) -> None:
+    """The attention's two edge ends (gather and rotate into the edge frames; rotate back and
+    sum into the targets): the plain indexing and ``bmm`` values, and gradients that pass
+    gradcheck (float64), for one node set (a block within a level) and for two (a sampling
+    block)."""
+    from orbitgrasp.model.nn._edge_ops import edge_aggregate, edge_messages
+    from orbitgrasp.model.nn._layout import EdgeLayout, edge_wigner
 
     torch.manual_seed(5)
-    x_src = torch.randn(7, 4, 3, dtype=torch.float64, requires_grad=True)
-    x_dst = x_src if same else torch.randn(5, 4, 3, dtype=torch.float64, requires_grad=True)
+    lay = EdgeLayout(2, 1)
+    x_src = torch.randn(7, 9, 3, dtype=torch.float64, requires_grad=True)
+    x_dst = x_src if same else torch.randn(5, 9, 3, dtype=torch.float64, requires_grad=True)
     src = torch.randint(0, 7, (11,))
     dst = torch.sort(torch.randint(0, x_dst.shape[0], (11,))).values
-    plain = torch.cat([x_src[src], x_dst[dst]], -1)
-    torch.testing.assert_close(gather_pair(x_src, x_dst, src, dst), plain)
+    d = edge_wigner(torch.randn(11, 3, dtype=torch.float64), lay)
+    plain = d @ torch.cat([x_src[src], x_dst[dst]], -1)
+    torch.testing.assert_close(edge_messages(x_src, x_dst, src, dst, d), plain)
+    with torch.no_grad():
+        torch.testing.assert_close(edge_messages(x_src, x_dst, src, dst, d), plain)
     if same:
-        assert torch.autograd.gradcheck(lambda a: gather_pair(a, a, src, dst), (x_src,))
+        assert torch.autograd.gradcheck(lambda a: edge_messages(a, a, src, dst, d), (x_src,))
     else:
-        assert torch.autograd.gradcheck(lambda a, b: gather_pair(a, b, src, dst), (x_src, x_dst))
-    values = torch.randn(11, 4, 6, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(lambda a, b: edge_messages(a, b, src, dst, d), (x_src, x_dst))
+    values = torch.randn(11, lay.num_kept, 6, dtype=torch.float64, requires_grad=True)
     n = x_dst.shape[0]
-    expected = torch.zeros(n, 4, 6, dtype=torch.float64).index_add(0, dst, values)
-    torch.testing.assert_close(sum_into_targets(values, dst, n), expected)
-    assert torch.autograd.gradcheck(lambda v: sum_into_targets(v, dst, n), (values,))
+    expected = torch.zeros(n, 9, 6, dtype=torch.float64).index_add(0, dst, d.transpose(1, 2) @ values)
+    f64 = torch.float64
+    torch.testing.assert_close(edge_aggregate(values, d, dst, n, f64), expected)
+    assert torch.autograd.gradcheck(lambda v: edge_aggregate(v, d, dst, n, f64), (values,))
 
 
 @pytest.mark.parametrize("extra, bias", [(2, True), (0, True), (0, False)])

@@ -32,6 +32,7 @@ from torch.utils.checkpoint import checkpoint
 
 from ._activation import SeparableS2Activation, SmoothLeakyReLU, grid_projection
 from ._drop import EquivariantDropout
+from ._edge_ops import edge_aggregate, edge_messages
 from ._graph import EdgeSet
 from ._layout import EdgeLayout, edge_wigner
 from ._linear import SO3Linear
@@ -43,70 +44,6 @@ __all__ = ["EquivariantGraphAttention"]
 
 #: Largest radial-basis table (edges x basis functions) kept per edge set (64 Mi: 128 MiB in bf16).
 RBF_CACHE_ENTRIES = 1 << 26
-
-
-class _SumIntoTargets(torch.autograd.Function):
-    """``index_add`` of edge values into their targets whose backward keeps only the index
-    (autograd's ``index_add`` keeps the whole ``(E, ...)`` source for ``expand_as``)."""
-
-    @staticmethod
-    def forward(ctx, values: Tensor, index: Tensor, num_targets: int) -> Tensor:
-        ctx.save_for_backward(index)
-        return _index_sum(values, index, num_targets)
-
-    @staticmethod
-    def backward(ctx, grad: Tensor) -> tuple[Tensor, None, None]:
-        (index,) = ctx.saved_tensors
-        return grad.index_select(0, index), None, None
-
-
-class _GatherPair(torch.autograd.Function):
-    """``cat([x_src[src], x_dst[dst]], -1)`` whose backward adds each half of the gradient into
-    its nodes with ``index_add_`` on a contiguous copy (autograd's backward of the two gathers
-    scatters strided halves of the cat's gradient: 6x slower on a 4,160-edge ``l3m2`` chunk,
-    8.4 against 1.5 ms per half)."""
-
-    @staticmethod
-    def forward(ctx, x_src: Tensor, x_dst: Tensor, src: Tensor, dst: Tensor) -> Tensor:
-        ctx.save_for_backward(src, dst)
-        ctx.same = x_src is x_dst
-        ctx.shapes = (x_src.shape, x_dst.shape)
-        return _gather_pair(x_src, x_dst, src, dst)
-
-    @staticmethod
-    def backward(ctx, g: Tensor) -> tuple[Tensor | None, Tensor | None, None, None]:
-        src, dst = ctx.saved_tensors
-        c = g.shape[-1] // 2
-        g_src, g_dst = g[..., :c].contiguous(), g[..., c:].contiguous()
-        shape_src, shape_dst = ctx.shapes
-        if ctx.same:  # one node set: both halves go into one gradient
-            gx = g.new_zeros(shape_src).index_add_(0, src, g_src).index_add_(0, dst, g_dst)
-            return gx, None, None, None
-        gs = g.new_zeros(shape_src).index_add_(0, src, g_src) if ctx.needs_input_grad[0] else None
-        gd = g.new_zeros(shape_dst).index_add_(0, dst, g_dst) if ctx.needs_input_grad[1] else None
-        return gs, gd, None, None
-
-
-def _gather_pair(x_src: Tensor, x_dst: Tensor, src: Tensor, dst: Tensor) -> Tensor:
-    return torch.cat([x_src.index_select(0, src), x_dst.index_select(0, dst)], dim=-1)
-
-
-def gather_pair(x_src: Tensor, x_dst: Tensor, src: Tensor, dst: Tensor) -> Tensor:
-    """``(N_s, K, C), (N_d, K, C), (E,), (E,) -> (E, K, 2C)``: source and target features of each edge."""
-    if torch.is_grad_enabled() and (x_src.requires_grad or x_dst.requires_grad):
-        return _GatherPair.apply(x_src, x_dst, src, dst)
-    return _gather_pair(x_src, x_dst, src, dst)
-
-
-def sum_into_targets(values: Tensor, index: Tensor, num_targets: int) -> Tensor:
-    """``(E, ...)`` edge values summed into ``(num_targets, ...)`` rows by ``index`` ``(E,)``."""
-    if torch.is_grad_enabled() and values.requires_grad:
-        return _SumIntoTargets.apply(values, index, num_targets)
-    return _index_sum(values, index, num_targets)
-
-
-def _index_sum(values: Tensor, index: Tensor, num_targets: int) -> Tensor:
-    return values.new_zeros(num_targets, *values.shape[1:]).index_add_(0, index, values)
 
 
 class EquivariantGraphAttention(nn.Module):
@@ -252,8 +189,7 @@ class EquivariantGraphAttention(nn.Module):
             d = edge_wigner(pad.vectors[e0:e1], self.layout).to(x_dst.dtype)
         e = src.shape[0]
         # 1. gather, rotate into the edge frame (kept orders only).
-        msg = gather_pair(x_src, x_dst, src, dst_local.clamp_max(d1 - d0 - 1) + d0)
-        msg = torch.bmm(d, msg)  # (E, kept, 2C)
+        msg = edge_messages(x_src, x_dst, src, dst_local.clamp_max(d1 - d0 - 1) + d0, d)  # (E, kept, 2C)
         # 2. SO(2) convolution with radial weights.
         rbf = rbf_all[e0:e1] if rbf_all is not None else self.rbf(pad.length[e0:e1]).to(msg.dtype)
         hidden, extra = self.conv1(msg, self._radial_weights(rbf, prep), prep["w1"])
@@ -297,8 +233,7 @@ class EquivariantGraphAttention(nn.Module):
         ]  # (E, 1, heads V): contiguous broadcast
         value = value * att if grad else value.mul_(att)
         # 5. back to the global frame and sum into the targets (accumulated in the output dtype).
-        out = torch.bmm(d.transpose(1, 2), value).to(out_dtype)  # (E, K, heads V)
-        return sum_into_targets(out, dst_local, n)[:-1]
+        return edge_aggregate(value, d, dst_local, n, out_dtype)[:-1]
 
     def _logits(self, alpha: Tensor, weight: Tensor, bias: Tensor, dot: Tensor) -> Tensor:
         """``(E, heads, alpha) -> (E, heads)``: ``dot . SmoothLeakyReLU(LayerNorm(alpha))``."""
