@@ -130,3 +130,22 @@ def test_a_resumed_run_reaches_the_same_weights_as_an_unbroken_one(tmp_path: Pat
         assert torch.equal(a, b), k
     with pytest.raises(ValueError, match="different settings"):
         Trainer(bundle, tmp_path / "b", replace(config, lr=1e-3))
+
+
+def test_bf16_edges_and_recomputation_are_runtime_settings(tmp_path: Path, bundle: TrainingBundle) -> None:
+    """The CPU training settings of ``orbitgrasp bench``: bf16 edge matmuls and recomputed
+    sampling blocks train (the loss falls), and a run may resume with another recompute mode."""
+    from orbitgrasp.model.nn import EquivariantGraphAttention
+
+    config = replace(CFG, edge_dtype="bf16", recompute="sampling")
+    trainer = Trainer(bundle, tmp_path, config)
+    attention = [m for m in trainer.model.modules() if isinstance(m, EquivariantGraphAttention)]
+    assert all(m.edge_dtype == torch.bfloat16 for m in attention)
+    assert any(m.checkpoint for m in attention) and not all(m.checkpoint for m in attention)
+    before = _train_loss(trainer)
+    trainer.fit(progress=False, max_steps=20)
+    assert _train_loss(trainer) < before
+    resumed = Trainer(bundle, tmp_path, replace(config, recompute="none"))
+    assert resumed.step == 20
+    with pytest.raises(ValueError, match="edge_dtype"):
+        Trainer(bundle, tmp_path / "x", replace(CFG, edge_dtype="fp16"))

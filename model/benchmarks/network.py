@@ -4,6 +4,7 @@ Usage (also ``python -m orbitgrasp.model.benchmarks.network``)::
 
     orbitgrasp bench [--preset P ...] [--k K] [--points N] [--device cpu|cuda]
                      [--dtype fp32|bf16] [--json] [--list] [--component so2] [--scene]
+                     [--equivariance] [--checkpoint all|sampling|none]
 
 Per preset (default: :data:`orbitgrasp.model.config.DEFAULT_PRESET`) and per ``k`` (default
 1 and 10): parameters, forward FLOPs (matmuls, counted analytically by
@@ -39,8 +40,9 @@ __all__ = ["ROOFLINE_GFLOPS", "main", "synthetic_neighbourhoods", "synthetic_sce
 #: Measured matmul rooflines of the project's 2-core CPU (machine notes), GFLOP/s.
 ROOFLINE_GFLOPS = {"fp32": 170.0, "bf16": 450.0}
 
-#: Checkpointing mode of the training-step measurement (see ``GraspQualityNet.set_checkpointing``).
-DEFAULT_CHECKPOINT = "sampling"
+#: Checkpointing mode of the training-step measurement (see ``GraspQualityNet.set_checkpointing``):
+#: none, as the trainer runs (peak 2.7 GB for ``l3m2``; ``sampling`` 2.05 GB, ``all`` 1.23 GB).
+DEFAULT_CHECKPOINT = "none"
 
 
 # --------------------------------------------------------------------------- inputs
@@ -253,6 +255,44 @@ def so2_component(preset: str, points: int, *, device: str, dtype: str, repeat: 
     }
 
 
+def equivariance_error(preset: str, points: int, *, device: str, dtype: str) -> dict:
+    """Equivariance error of one forward pass with the per-edge computation in ``dtype``.
+
+    The untrained preset (seed 0) on one synthetic neighbourhood, float32 node features:
+    ``max|f(g x) - D(g) f(x)| / max|D(g) f(x)|`` over 3 random rotations
+    (:func:`~orbitgrasp.model.testing.assert_equivariant`), and the deviation of the output
+    from the same network with float32 edges, ``max|f - f_fp32| / max|f_fp32|``.
+    """
+    from ..testing import POINTS, VECTORS, assert_equivariant, sh_rep
+
+    dev = torch.device(device)
+    torch.manual_seed(0)
+    cfg = get_preset(preset)
+    model = GraspQualityNet(cfg).to(dev).eval()
+    p, n, b = (t.to(dev) for t in synthetic_neighbourhoods(1, points))
+    with torch.no_grad():
+        model.set_edge_dtype(None)
+        ref = model(p, n, b)
+        model.set_edge_dtype(torch.bfloat16 if dtype == "bf16" else None)
+        out = model(p, n, b)
+        err = assert_equivariant(
+            lambda pp, nn_: model(pp, nn_, b),
+            [(p, POINTS), (n, VECTORS)],
+            sh_rep(cfg.lmax),
+            dtype=torch.float32,
+            translate=False,
+            tolerance=math.inf,
+        )
+    return {
+        "component": "equivariance",
+        "preset": preset,
+        "points": points,
+        "dtype": dtype,
+        "equivariance_error": err,
+        "deviation_from_fp32": ((out - ref).abs().max() / ref.abs().max()).item(),
+    }
+
+
 def scene_pass(preset: str, *, device: str, dtype: str, repeat: int) -> dict:
     """The whole synthetic scene in one forward pass (no overlapping neighbourhoods)."""
     dev = torch.device(device)
@@ -318,6 +358,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     ap.add_argument(
         "--scene", action="store_true", help="also time the whole synthetic scene in one pass"
+    )
+    ap.add_argument(
+        "--equivariance",
+        action="store_true",
+        help="also measure the equivariance error of one forward pass in --dtype",
     )
     ap.add_argument("--json", action="store_true", help="one JSON object per line")
     ap.add_argument(
@@ -437,6 +482,14 @@ def main(argv: list[str] | None = None) -> int:
                 else f"{name:10s} scene {rec['points']} points in one pass: {rec['forward_s']:.3f} s "
                 f"({rec['gflops_per_s']:.0f} GFLOP/s) peak={rec['peak_mem_mb']:.0f} MB"
             )
+        if args.equivariance:
+            rec = equivariance_error(name, args.points, device=args.device, dtype=args.dtype)
+            print(
+                json.dumps(rec)
+                if args.json
+                else f"{name:10s} equivariance, {args.dtype} edges, 3 rotations: normalised error "
+                f"{rec['equivariance_error']:.2e}; output vs fp32 edges: {rec['deviation_from_fp32']:.2e}"
+            )
     return 0
 
 
@@ -455,11 +508,11 @@ def _run_isolated(argv: list[str], presets: list[str], ks: list[int]) -> int:
         if a.startswith(("--preset=", "--k=")):
             continue
         base.append(a)
-    scene = "--scene" in base
-    base = [a for a in base if a != "--scene"]
+    once = [a for a in base if a in ("--scene", "--equivariance")]  # with the last k only
+    base = [a for a in base if a not in once]
     for name in presets:
         for j, k in enumerate(ks):
-            extra = ["--scene"] if scene and j == len(ks) - 1 else []
+            extra = once if j == len(ks) - 1 else []
             cmd = [
                 sys.executable,
                 "-m",

@@ -39,6 +39,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--device", default="cuda" if _cuda() else "cpu")
     p.add_argument("--threads", type=int, default=None, help="CPU threads for torch")
+    p.add_argument("--edge-dtype", choices=["fp32", "bf16"], default=d.edge_dtype,
+                   help="dtype of the attention's per-edge matmuls (bf16: AMX on CPU)")
+    p.add_argument("--recompute", choices=["none", "sampling", "all"], default=d.recompute,
+                   help="attention blocks recomputed in the backward pass (less memory, more time)")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many more steps (resume later)")
     p.add_argument("--no-progress", action="store_true")
     return p

@@ -72,6 +72,12 @@ class TrainConfig:
     device: str = "cpu"
     amp: bool = True  # bf16 autocast on CUDA (ignored on CPU)
     threads: int | None = None  # torch intra-op threads on CPU (None: torch's default)
+    # per-edge matmuls of the attention in "fp32" or "bf16" (AMX on CPU: the fast setting
+    # of `orbitgrasp bench`; node features, norms and sums stay float32)
+    edge_dtype: str = "fp32"
+    # attention blocks recomputed in the backward pass (GraspQualityNet.set_checkpointing):
+    # "none", "sampling" or "all", trading time for memory
+    recompute: str = "none"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -126,6 +132,8 @@ class Trainer:
         self.device = torch.device(config.device)
         if config.targets not in ("feasible", "all"):
             raise ValueError(f"targets must be 'feasible' or 'all', got {config.targets!r}")
+        if config.edge_dtype not in ("fp32", "bf16"):
+            raise ValueError(f"edge_dtype must be 'fp32' or 'bf16', got {config.edge_dtype!r}")
         use = feasible_mask(bundle) if config.targets == "feasible" else None
         train_scenes, val_scenes = split_scenes(bundle.num_scenes, config.val_fraction, config.seed)
         self.train_examples = build_examples(bundle, train_scenes, grasps=use)
@@ -144,6 +152,8 @@ class Trainer:
         }
         torch.manual_seed(config.seed)
         self.model = GraspQualityNet(get_preset(config.preset)).to(self.device)
+        self.model.set_edge_dtype(torch.bfloat16 if config.edge_dtype == "bf16" else None)
+        self.model.set_checkpointing(config.recompute)
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, _lr_lambda(config))
         self.step = 0
@@ -174,7 +184,7 @@ class Trainer:
         state = torch.load(self.out / "checkpoint.pt", map_location=self.device, weights_only=True)
         saved = json.loads(state["config"])
         mine = self.config.to_dict()
-        ignore = {"device", "threads", "checkpoint_minutes", "log_every", "amp"}
+        ignore = {"device", "threads", "checkpoint_minutes", "log_every", "amp", "recompute"}
         diff = {k for k in mine if k not in ignore and saved.get(k) != mine[k]}
         if diff:
             raise ValueError(f"{self.out} holds a run with different settings: {sorted(diff)}")
