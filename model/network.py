@@ -117,7 +117,10 @@ class GraspQualityNet(nn.Module):
         super().__init__()
         self.config = config
         self.edge_chunk_size = DEFAULT_EDGE_CHUNK
-        #: whether :meth:`set_edge_dtype` also lowers the FFN's grid part (slower on CPU: measured)
+        #: whether :meth:`set_edge_dtype` also lowers the FFN's grid part. Off: measured on the
+        #: 2-core CPU with bf16, it made the ``l3m2`` grid MLP faster (forward 1.21 -> 1.15 s,
+        #: training step about 4% faster) but ``cpu-l2m2``'s single grid slower (k = 10:
+        #: 0.79 -> 0.82 s), for a larger equivariance error.
         self.ffn_grid_low_precision = False
         c = config
         self.layout = EdgeLayout(c.lmax, c.mmax)
@@ -229,8 +232,8 @@ class GraspQualityNet(nn.Module):
 
         ``torch.bfloat16`` puts the edge matmuls (rotations, radial MLP, SO(2) convolutions)
         on AMX/tensor cores; the sphere-grid activations, node features, norms, the FFN,
-        softmax and the sums over edges stay in the input dtype (on CPU bf16 elementwise
-        work is slower than float32; ``ffn_grid_low_precision`` lowers the FFN grid too).
+        softmax and the sums over edges stay in the input dtype (``ffn_grid_low_precision``
+        lowers the FFN grid too).
         """
         for m in self.modules():
             if isinstance(m, EquivariantGraphAttention):

@@ -484,3 +484,12 @@ def test_so2_convolution_with_radial_weights_has_exact_gradients() -> None:
     y, extra = conv(x, radial)
     torch.testing.assert_close(y, y_ng)
     torch.testing.assert_close(extra, extra_ng)
+
+
+def test_grid_blocks_fit_the_cache_on_cpu_and_are_whole_elsewhere() -> None:
+    from orbitgrasp.model.nn._activation import GRID_BLOCK_BYTES, grid_block_rows
+
+    assert grid_block_rows(35, 64, torch.empty(0)) == GRID_BLOCK_BYTES // (35 * 64 * 4)
+    assert grid_block_rows(35, 64, torch.empty(0, dtype=torch.bfloat16)) == GRID_BLOCK_BYTES // (35 * 64 * 2)
+    assert grid_block_rows(10**7, 10**3, torch.empty(0)) == 1
+    assert grid_block_rows(35, 64, torch.empty(0, device="meta")) >= 2**40

@@ -85,10 +85,13 @@ def prescaled_activation(v: Tensor, kind: str) -> Tensor:
 GRID_BLOCK_BYTES = 2 << 20
 
 
-def grid_block_rows(grid_points: int, channels: int, dtype: torch.dtype) -> int:
-    """Leading rows per block so that ``(rows, grid_points, channels)`` fits :data:`GRID_BLOCK_BYTES`."""
-    itemsize = torch.empty((), dtype=dtype).element_size()
-    return max(1, GRID_BLOCK_BYTES // max(1, grid_points * channels * itemsize))
+def grid_block_rows(grid_points: int, channels: int, like: Tensor) -> int:
+    """Leading rows per block so that ``(rows, grid_points, channels)`` in ``like``'s dtype fits
+    :data:`GRID_BLOCK_BYTES`; on a GPU, where a block is a kernel launch and not a cache's
+    worth, every row in one block."""
+    if like.device.type != "cpu":
+        return 1 << 62
+    return max(1, GRID_BLOCK_BYTES // max(1, grid_points * channels * like.element_size()))
 
 
 def _row_blocks(rows: int, step: int):
@@ -112,7 +115,7 @@ class _GridProjection(torch.autograd.Function):
         h3, gy3 = _rows3(h), _rows3(gy)
         gh = h.new_empty(h.shape)  # contiguous, so that gh3 is a view
         gh3 = _rows3(gh)
-        step = ctx.rows or grid_block_rows(to_g.shape[0], h3.shape[-1], gd)
+        step = ctx.rows or grid_block_rows(to_g.shape[0], h3.shape[-1], to_g)
         for a, b in _row_blocks(h3.shape[0], step):
             v = torch.matmul(to_g, h3[a:b].to(gd))
             u = _times_derivative_(torch.matmul(from_g.transpose(0, 1), gy3[a:b].to(gd)), v, ctx.kind)
@@ -155,7 +158,7 @@ class _GridMLP(torch.autograd.Function):
         dw = w.new_zeros(w.shape, dtype=acc) if ctx.needs_input_grad[3] else None
         gy = y.new_empty(y.shape)
         gy3 = _rows3(gy)
-        step = ctx.rows or grid_block_rows(max(to_g.shape[0], c), c, y.dtype)
+        step = ctx.rows or grid_block_rows(max(to_g.shape[0], c), c, y)
         for a, b in _row_blocks(y3.shape[0], step):
             v1 = torch.matmul(to_g, y3[a:b])
             g1 = prescaled_activation(v1, kind)  # out of place: v1 is needed below
@@ -192,7 +195,7 @@ def _grid_projection_values(
     h3 = _rows3(h)
     out = h.new_empty(*h.shape[:-2], from_g.shape[0], h.shape[-1], dtype=gd)
     out3 = _rows3(out)  # a view: the returned tensor is the base, which callers may edit in place
-    step = rows or grid_block_rows(to_g.shape[0], h3.shape[-1], gd)
+    step = rows or grid_block_rows(to_g.shape[0], h3.shape[-1], to_g)
     for a, b in _row_blocks(h3.shape[0], step):
         torch.matmul(from_g, _act_(torch.matmul(to_g, h3[a:b].to(gd)), kind), out=out3[a:b])
     return out
@@ -204,7 +207,7 @@ def _grid_mlp_values(
     y3 = _rows3(y)
     out = y.new_empty(*y.shape[:-2], from_g.shape[0], w.shape[1])
     out3 = _rows3(out)
-    step = rows or grid_block_rows(max(to_g.shape[0], w.shape[0]), w.shape[0], y.dtype)
+    step = rows or grid_block_rows(max(to_g.shape[0], w.shape[0]), w.shape[0], y)
     for a, b in _row_blocks(y3.shape[0], step):
         v = _act_(torch.matmul(_act_(torch.matmul(to_g, y3[a:b]), kind), w), kind)
         torch.matmul(from_g, v, out=out3[a:b])
