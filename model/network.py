@@ -45,10 +45,15 @@ from .nn import (
     reverse_edges,
 )
 
-__all__ = ["DEFAULT_EDGE_CHUNK", "Graph", "GraspQualityNet", "configure_cpu_allocator"]
+__all__ = ["DEFAULT_EDGE_CHUNK", "GPU_EDGE_CHUNK", "Graph", "GraspQualityNet", "configure_cpu_allocator"]
 
-#: Edges per chunk of the attention (a run-time knob: results do not depend on it).
+#: Edges per chunk of the attention on CPU (a run-time knob: results do not depend on it).
+#: Measured for the ``l3m2`` training step on 2 cores: 1,024 and 2,048 edges were 25% and 9%
+#: slower (per-chunk weight-gradient matmuls get short), 8,192 about 4% faster for 0.1 GB more.
 DEFAULT_EDGE_CHUNK = 4096
+
+#: Edges per chunk on a GPU, where each chunk costs some 40 kernel launches, not cache misses.
+GPU_EDGE_CHUNK = 1 << 17
 
 
 @dataclass
@@ -111,12 +116,13 @@ def _segment_mean_centre(points: Tensor, batch: Tensor, num_segments: int) -> Te
 
 
 class GraspQualityNet(nn.Module):
-    """See the module doc. ``edge_chunk_size``: edges per attention chunk (run time)."""
+    """See the module doc. ``edge_chunk_size``: edges per attention chunk (run time; ``None``:
+    :data:`DEFAULT_EDGE_CHUNK` on CPU, :data:`GPU_EDGE_CHUNK` on other devices)."""
 
     def __init__(self, config: NetworkConfig) -> None:
         super().__init__()
         self.config = config
-        self.edge_chunk_size = DEFAULT_EDGE_CHUNK
+        self.edge_chunk_size: int | None = None
         #: whether :meth:`set_edge_dtype` also lowers the FFN's grid part. Off: measured on the
         #: 2-core CPU with bf16, it made the ``l3m2`` grid MLP faster (forward 1.21 -> 1.15 s,
         #: training step about 4% faster) but ``cpu-l2m2``'s single grid slower (k = 10:
@@ -167,7 +173,7 @@ class GraspQualityNet(nn.Module):
     def build_graph(self, points: Tensor, batch: Tensor, num_segments: int) -> Graph:
         """The levels and edge sets for centred ``points`` (see the module doc)."""
         c = self.config
-        chunk = self.edge_chunk_size
+        chunk = self.edge_chunk_size or (DEFAULT_EDGE_CHUNK if points.device.type == "cpu" else GPU_EDGE_CHUNK)
         positions, batches, samples = [points], [batch], [None]
         for i in range(1, c.num_levels):
             idx = farthest_point_sampling(positions[-1], ratio=c.fps_ratios[i], batch=batches[-1])
