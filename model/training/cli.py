@@ -61,6 +61,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from .trainer import Trainer
 
+    if args.device == "cpu":
+        from orbitgrasp.model.network import configure_cpu_allocator
+
+        configure_cpu_allocator()  # large tensors stay on the heap: no page faults per step
     names = {f.name for f in fields(TrainConfig)}
     values = {k: v for k, v in vars(args).items() if k in names}
     config = TrainConfig(**values, augment=not args.no_augment)
