@@ -180,6 +180,7 @@ def measure(
 def so2_component(preset: str, points: int, *, device: str, dtype: str, repeat: int) -> dict:
     """Time the first SO(2) convolution of an attention block (ours and a straightforward one)."""
     from ..nn import EdgeLayout
+    from ..nn._edge_ops import edge_messages
     from ..so3 import edge_frames, wigner_D
 
     dev = torch.device(device)
@@ -202,9 +203,7 @@ def so2_component(preset: str, points: int, *, device: str, dtype: str, repeat: 
         def ours():
             for e0, e1, d0, d1 in pad.chunks:
                 src, dst = pad.src[e0:e1], pad.dst_local[e0:e1].clamp_max(d1 - d0 - 1) + d0
-                msg = torch.bmm(
-                    wig[e0:e1], torch.cat([x.index_select(0, src), x.index_select(0, dst)], -1)
-                )
+                msg = edge_messages(x, x, src, dst, wig[e0:e1])
                 att.conv1(msg, att._radial_weights(rbf[e0:e1], prep), prep["w1"])
 
         full = wigner_D(edge_frames(edges.vectors), cfg.lmax).to(cd)

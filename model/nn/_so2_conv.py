@@ -48,8 +48,9 @@ class RadialLayer(NamedTuple):
 
 
 class _SO2Function(torch.autograd.Function):
-    """``SO2Convolution`` of ``x``, of ``x * radial`` or of ``x * layer.radial()`` with a
-    hand-written backward pass.
+    """``SO2Convolution`` of ``x``, of ``x * radial`` or of ``x * layer.values()`` with a
+    hand-written backward pass (which of the three: by the number of radial arguments,
+    0, 1 or 3).
 
     It keeps ``x`` and ``radial`` (or the radial layer's input) but not their product
     (recomputed in the backward pass: one elementwise pass, against a stored copy of
@@ -59,11 +60,11 @@ class _SO2Function(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, conv: SO2Convolution, mode: str, x: Tensor, bias: Tensor | None, n_weights: int, *rest: Tensor):
+    def forward(ctx, conv: SO2Convolution, x: Tensor, bias: Tensor | None, n_weights: int, *rest: Tensor):
         weights, radial_args = list(rest[:n_weights]), rest[n_weights:]
-        ctx.conv, ctx.mode, ctx.n_weights, ctx.has_bias = conv, mode, n_weights, bias is not None
+        ctx.conv, ctx.n_weights, ctx.has_bias = conv, n_weights, bias is not None
         ctx.save_for_backward(x, *weights, *radial_args)
-        return conv._blocks(x * _radial(mode, radial_args, x) if mode != "none" else x, weights, bias)
+        return conv._blocks(x * _radial(radial_args, x) if radial_args else x, weights, bias)
 
     @staticmethod
     def backward(ctx, gy: Tensor | None, gextra: Tensor | None):
@@ -72,7 +73,7 @@ class _SO2Function(torch.autograd.Function):
         conv: SO2Convolution = ctx.conv
         e, n0, c_out = x.shape[0], conv.lmax + 1, conv.out_channels
         offs = conv.layout.block_offsets
-        radial = _radial(ctx.mode, radial_args, x) if ctx.mode != "none" else None
+        radial = _radial(radial_args, x) if radial_args else None
         xr = x * radial if radial is not None else x
         if gy is None:
             gy = x.new_zeros(e, x.shape[1], c_out)
@@ -87,21 +88,21 @@ class _SO2Function(torch.autograd.Function):
             grads.append(xr[:, a:b].reshape(e, -1).transpose(0, 1) @ gi)
             torch.mm(gi, w.transpose(0, 1), out=gxr[:, a:b].view(e, -1))
         gbias = g0.sum(0) if ctx.has_bias else None
-        head = (None, None)
         if radial is None:
-            return *head, gxr, gbias, None, *grads
+            return None, gxr, gbias, None, *grads
         g_radial = gxr * x
         gx = gxr.mul_(radial)
-        if ctx.mode == "tensor":
-            return *head, gx, gbias, None, *grads, g_radial
-        hidden, weight, _ = radial_args
+        if len(radial_args) == 1:  # the radial weights themselves
+            return None, gx, gbias, None, *grads, g_radial
+        hidden, weight, _ = radial_args  # a RadialLayer
         g_radial = g_radial.view(e, -1)
         g_hidden = g_radial @ weight
-        return *head, gx, gbias, None, *grads, g_hidden, g_radial.transpose(0, 1) @ hidden, g_radial.sum(0)
+        return None, gx, gbias, None, *grads, g_hidden, g_radial.transpose(0, 1) @ hidden, g_radial.sum(0)
 
 
-def _radial(mode: str, args: tuple[Tensor, ...], x: Tensor) -> Tensor:
-    return args[0] if mode == "tensor" else RadialLayer(*args).values().view_as(x)
+def _radial(args: tuple[Tensor, ...], x: Tensor) -> Tensor:
+    """The radial weights ``(E, kept, C_in)`` from ``(radial,)`` or a RadialLayer's fields."""
+    return args[0] if len(args) == 1 else RadialLayer(*args).values().view_as(x)
 
 
 class SO2Convolution(nn.Module):
@@ -169,13 +170,8 @@ class SO2Convolution(nn.Module):
             weights = self.fused_weights(x.dtype)
         bias = self.bias_m0.to(x.dtype) if self.bias_m0 is not None else None
         if torch.is_grad_enabled():
-            if radial is None:
-                mode, args = "none", ()
-            elif isinstance(radial, RadialLayer):
-                mode, args = "layer", tuple(radial)
-            else:
-                mode, args = "tensor", (radial,)
-            return _SO2Function.apply(self, mode, x, bias, len(weights), *weights, *args)
+            args = () if radial is None else tuple(radial) if isinstance(radial, RadialLayer) else (radial,)
+            return _SO2Function.apply(self, x, bias, len(weights), *weights, *args)
         if isinstance(radial, RadialLayer):
             radial = radial.values().view_as(x)
         return self._blocks(x.mul_(radial) if radial is not None else x, weights, bias)
