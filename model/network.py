@@ -123,11 +123,11 @@ class GraspQualityNet(nn.Module):
         super().__init__()
         self.config = config
         self.edge_chunk_size: int | None = None
-        #: whether :meth:`set_edge_dtype` also lowers the FFN's grid part. Off: measured on the
-        #: 2-core CPU with bf16, it made the ``l3m2`` grid MLP faster (forward 1.21 -> 1.15 s,
-        #: training step about 4% faster) but ``cpu-l2m2``'s single grid slower (k = 10:
-        #: 0.79 -> 0.82 s), for a larger equivariance error.
-        self.ffn_grid_low_precision = False
+        #: whether :meth:`set_edge_dtype` also lowers the FFN's grid part; ``None``: where the
+        #: FFN is a grid MLP (``ffn_grid_mlp``). Measured on the 2-core CPU with bf16: it made the
+        #: ``l3m2`` grid MLP faster (forward 1.21 -> 1.15 s, training step about 4% faster) and
+        #: ``cpu-l2m2``'s single grid slower (k = 10: 0.79 -> 0.82 s).
+        self.ffn_grid_low_precision: bool | None = None
         c = config
         self.layout = EdgeLayout(c.lmax, c.mmax)
         attention = {
@@ -241,11 +241,13 @@ class GraspQualityNet(nn.Module):
         softmax and the sums over edges stay in the input dtype (``ffn_grid_low_precision``
         lowers the FFN grid too).
         """
+        low = self.ffn_grid_low_precision
+        low = self.config.ffn_grid_mlp if low is None else low
         for m in self.modules():
             if isinstance(m, EquivariantGraphAttention):
                 m.edge_dtype = dtype
-            elif isinstance(m, GridFeedForward) and self.ffn_grid_low_precision:
-                m.grid_dtype = dtype
+            elif isinstance(m, GridFeedForward):
+                m.grid_dtype = dtype if low else None
         return self
 
     def set_checkpointing(self, mode: bool | str) -> GraspQualityNet:

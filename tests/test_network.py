@@ -150,6 +150,23 @@ def test_bf16_edges_error_is_bounded():
     assert err < 5e-2 and ((got - ref).abs().max() / ref.abs().max()).item() < 5e-2
 
 
+@pytest.mark.parametrize("grid_mlp, setting, lowered", [
+    (True, None, True), (False, None, False), (True, False, False), (False, True, True),
+])
+def test_bf16_lowers_the_ffn_grid_where_it_is_a_grid_mlp(grid_mlp, setting, lowered):
+    """``set_edge_dtype(bf16)`` lowers the FFN grid of grid-MLP presets (faster there on CPU),
+    not the single grid of the others, unless ``ffn_grid_low_precision`` says otherwise."""
+    from orbitgrasp.model.nn import GridFeedForward
+
+    net = GraspQualityNet(SMALL.replace(ffn_grid_mlp=grid_mlp))
+    net.ffn_grid_low_precision = setting
+    net.set_edge_dtype(torch.bfloat16)
+    ffns = [m for m in net.modules() if isinstance(m, GridFeedForward)]
+    assert ffns and all(m.grid_dtype == (torch.bfloat16 if lowered else None) for m in ffns)
+    net.set_edge_dtype(None)
+    assert all(m.grid_dtype is None for m in ffns)
+
+
 # --------------------------------------------------------------------------- invariances, batching
 def test_translation_invariance_and_centring():
     net = _net(SMALL)
