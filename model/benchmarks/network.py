@@ -10,7 +10,8 @@ Per preset (default: :data:`orbitgrasp.model.config.DEFAULT_PRESET`) and per ``k
 1 and 10): parameters, forward FLOPs (matmuls, counted analytically by
 ``GraspQualityNet.flops``), inference time (graph building + forward, ``torch.no_grad``,
 best of ``--repeat``), achieved GFLOP/s, training-step time (forward + backward, train mode,
-one step) and peak memory (CPU: peak RSS of the process during the call, reset through
+best of ``--repeat`` steps after one warm-up step: single steps varied by 10-20% on the
+shared 2-core host) and peak memory (CPU: peak RSS of the process during the call, reset through
 ``/proc/self/clear_refs``; CUDA: ``max_memory_allocated``). Inputs are synthetic tabletop
 neighbourhoods (:func:`synthetic_neighbourhoods`: the ray-cast depth cloud of
 :mod:`._synthetic` after the service's preprocessing, ``--points`` nearest points around
@@ -173,7 +174,7 @@ def measure(
             out = model(p, n, b)
             out.square().mean().backward()
 
-        rec["forward_backward_s"], rec["peak_mem_train_mb"] = _timed(step, dev, max(1, repeat // 2))
+        rec["forward_backward_s"], rec["peak_mem_train_mb"] = _timed(step, dev, repeat)
     return rec
 
 
