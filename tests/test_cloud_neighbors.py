@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-import orbitgrasp.model.cloud._neighbors as nbmod
+import orbitgrasp.model.cloud._search as nbmod
 from orbitgrasp.model.cloud import (
     farthest_point_sampling,
     knn,

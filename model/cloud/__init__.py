@@ -8,7 +8,7 @@ and run on any device. Ragged batches are sorted segment-id vectors (see
 :func:`segment_offsets`). Bad input raises the typed errors of :mod:`orbitgrasp.model.errors`.
 """
 
-from ._neighbors import (
+from ._search import (
     BLOCK_ENTRIES,
     farthest_point_sampling,
     knn,

@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from ..errors import InvalidInputError, NonFiniteError, NotEnoughPointsError
-from ._neighbors import farthest_point_sampling
+from ._search import farthest_point_sampling
 from ._validate import (
     _check_normals_tensor,
     _check_points_tensor,
