@@ -34,7 +34,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
+from orbitgrasp.model.synthetic import synthetic_depth_scene
 
 __all__ = ["main", "run_config"]
 

@@ -19,8 +19,8 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Any
 
-from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
 from orbitgrasp.model.detection import DetectionConfig, Detector, Prepared
+from orbitgrasp.model.synthetic import synthetic_depth_scene
 
 from .batcher import Batcher, BatcherClosed, BatchInfo
 from .core import DetectCall, Outcome, model_arguments

@@ -8,7 +8,7 @@ import httpx
 import numpy as np
 import pytest
 
-from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
+from orbitgrasp.model.synthetic import synthetic_depth_scene
 from orbitgrasp_client import (
     APIConnectionError,
     APIError,

@@ -7,7 +7,6 @@ import dataclasses
 import numpy as np
 import pytest
 
-from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
 from orbitgrasp.model.cloud import (
     PreprocessConfig,
     RadiusOutlierConfig,
@@ -21,6 +20,7 @@ from orbitgrasp.model.cloud import (
     voxel_downsample,
 )
 from orbitgrasp.model.errors import EmptyCloudError, InvalidInputError, NonFiniteError
+from orbitgrasp.model.synthetic import synthetic_depth_scene
 
 
 def plane_with_outliers(seed: int = 0, n_out: int = 12):

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
 from orbitgrasp.model.detection import DetectionConfig, Detector, rotation_nms
 from orbitgrasp.model.errors import EmptyCloudError, NonFiniteError
 from orbitgrasp.model.so3 import spherical_harmonics
+from orbitgrasp.model.synthetic import synthetic_depth_scene
 
 
 class TopDownPreference(torch.nn.Module):

@@ -9,7 +9,7 @@ import httpx
 import numpy as np
 import pytest
 
-from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
+from orbitgrasp.model.synthetic import synthetic_depth_scene
 
 OPTIONS = {"num_centers": 2, "min_quality": 0.0, "top_k": 8, "table_height": 0.05}
 

@@ -10,8 +10,8 @@ import httpx
 import numpy as np
 import pytest
 
-from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
 from orbitgrasp.model.collision import CollisionConfig, hand_collision_counts, hand_lowest_z
+from orbitgrasp.model.synthetic import synthetic_depth_scene
 
 
 @pytest.fixture(scope="module")

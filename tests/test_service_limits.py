@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from conftest import start_server, stop_server
 
-from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
+from orbitgrasp.model.synthetic import synthetic_depth_scene
 
 TOKEN = "s3cret-token"
 AUTH = {"authorization": f"Bearer {TOKEN}"}

@@ -12,7 +12,7 @@ import httpx
 import numpy as np
 from conftest import server_log, start_server
 
-from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
+from orbitgrasp.model.synthetic import synthetic_depth_scene
 
 
 def test_request_ids_are_echoed_or_made(server_url):

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
 from orbitgrasp.model.cloud import (
     NeighbourhoodConfig,
     PreprocessConfig,
@@ -28,6 +27,7 @@ from orbitgrasp.model.detection import (
 from orbitgrasp.model.errors import EmptyCloudError, InvalidInputError
 from orbitgrasp.model.grasp import PANDA
 from orbitgrasp.model.network import GraspQualityNet
+from orbitgrasp.model.synthetic import synthetic_depth_scene
 from orbitgrasp.model.table import TableFitConfig, fit_table, resolve_table
 from orbitgrasp.model.target import Target
 

@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from conftest import free_port, start_server, stop_server
 
-from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
 from orbitgrasp.model.collision import CollisionConfig
+from orbitgrasp.model.synthetic import synthetic_depth_scene
 from orbitgrasp.service._proto import grasps_pb2, grasps_pb2_grpc
 from orbitgrasp.service.codec import options_from_query
 from orbitgrasp.service.core import DetectCall, model_arguments

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import free_port
 
-from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
+from orbitgrasp.model.synthetic import synthetic_depth_scene
 
 ray = pytest.importorskip("ray")
 serve = pytest.importorskip("ray.serve")

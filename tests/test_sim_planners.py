@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
 from orbitgrasp.model.cloud import PreprocessConfig
 from orbitgrasp.model.collision import CollisionConfig
 from orbitgrasp.model.detection import DetectionConfig
 from orbitgrasp.model.grasp import PANDA
 from orbitgrasp.model.orbit import table_backoff
+from orbitgrasp.model.synthetic import synthetic_depth_scene
 from orbitgrasp.simulator.baseline import BaselineConfig, BaselinePlanner
 from orbitgrasp.simulator.planners import (
     GraspPlanner,

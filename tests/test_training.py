@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
 from orbitgrasp.model.cloud import PreprocessConfig, preprocess
 from orbitgrasp.model.data.bundle import TrainingBundle
 from orbitgrasp.model.orbit import orbit_directions
+from orbitgrasp.model.synthetic import synthetic_depth_scene
 from orbitgrasp.model.training import (
     TrainConfig,
     Trainer,

@@ -229,7 +229,7 @@ def test_read_cloud_reads_npy_npz_and_ply(tmp_path: Path) -> None:
 
 
 def test_render_cli_grasps_sphere_and_benchmark(tmp_path: Path, capsys) -> None:
-    from orbitgrasp.model.benchmarks._synthetic import synthetic_depth_scene
+    from orbitgrasp.model.synthetic import synthetic_depth_scene
 
     scene = synthetic_depth_scene(seed=0)
     np.save(tmp_path / "cloud.npy", scene.points.astype(np.float32))

@@ -9,7 +9,7 @@ header prints the policy in force.
 
 Prints one row per operation: its size, the median and the minimum wall time over
 ``--repeats`` runs (after one warm-up run) and a throughput where one applies. The
-scene-scale rows use :func:`~orbitgrasp.model.benchmarks._synthetic.synthetic_depth_scene`
+scene-scale rows use :func:`~orbitgrasp.model.synthetic.synthetic_depth_scene`
 (a ray-cast 640 x 480 single-view cloud of about 65k points); those are numpy/scipy and
 always run on the CPU.
 """
@@ -41,7 +41,7 @@ from ..cloud import (
     voxel_downsample,
 )
 from ..so3 import edge_frames, random_rotations, spherical_harmonics, wigner_D
-from ._synthetic import synthetic_depth_scene
+from ..synthetic import synthetic_depth_scene
 
 __all__ = ["Row", "main", "run"]
 

@@ -14,8 +14,8 @@ best of ``--repeat`` steps after one warm-up step: single steps varied by 10-20%
 shared 2-core host) and peak memory (CPU: peak RSS of the process during the call, reset through
 ``/proc/self/clear_refs``; CUDA: ``max_memory_allocated``). Inputs are synthetic tabletop
 neighbourhoods (:func:`synthetic_neighbourhoods`: the ray-cast depth cloud of
-:mod:`._synthetic` after the service's preprocessing, ``--points`` nearest points around
-FPS centres). ``--component so2`` times one SO(2) convolution (gather, rotation into the edge
+:mod:`orbitgrasp.model.synthetic` after the service's preprocessing, ``--points`` nearest points
+around FPS centres). ``--component so2`` times one SO(2) convolution (gather, rotation into the edge
 frames, radial weights, the SO(2) linear map) against a straightforward implementation.
 """
 
@@ -34,7 +34,7 @@ import torch
 from ..cloud import PreprocessConfig, farthest_point_sampling, knn, preprocess
 from ..config import DEFAULT_PRESET, PRESETS, get_preset
 from ..network import GraspQualityNet, configure_cpu_allocator
-from ._synthetic import TABLE_HEIGHT, synthetic_depth_scene
+from ..synthetic import TABLE_HEIGHT, synthetic_depth_scene
 
 __all__ = ["ROOFLINE_GFLOPS", "main", "synthetic_neighbourhoods", "synthetic_scene"]
 
@@ -48,7 +48,7 @@ DEFAULT_CHECKPOINT = "none"
 
 # --------------------------------------------------------------------------- inputs
 def synthetic_scene(seed: int = 0, *, dtype: torch.dtype = torch.float32):
-    """The preprocessed synthetic tabletop of :mod:`._synthetic` (table at z = 0.05 m).
+    """The preprocessed tabletop of :mod:`orbitgrasp.model.synthetic` (table at z = 0.05 m).
 
     The ray-cast depth cloud goes through the same :func:`~orbitgrasp.model.cloud.preprocess`
     as the service's requests (benchmark workspace, outlier removal, normals, 5.5 mm

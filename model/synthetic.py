@@ -1,7 +1,7 @@
 """A synthetic single-view depth cloud of a tabletop scene, by numpy ray casting (no pybullet).
 
-For benchmarks and tests: a finite table plane at z = 0.05 m and a few boxes,
-cylinders and spheres resting on it, seen by the benchmark's single-view camera
+For the service's warm-up, benchmarks and tests: a finite table plane at z = 0.05 m and a
+few boxes, cylinders and spheres resting on it, seen by the benchmark's single-view camera
 (640 x 480, fx = fy = 450, looking at (0.15, 0.15, 0.15) from a distance of 1.75 x 0.3 m at
 polar angle pi/3), with Gaussian point noise (0.5 mm) and a few percent of uniform
 outliers. World frame, z-up, metres. Deterministic for a given seed.
