@@ -4,7 +4,7 @@ Usage (also ``python -m orbitgrasp.model.benchmarks.network``)::
 
     orbitgrasp bench [--preset P ...] [--k K] [--points N] [--device cpu|cuda]
                      [--dtype fp32|bf16] [--json] [--list] [--component so2] [--scene]
-                     [--equivariance] [--checkpoint all|sampling|none]
+                     [--equivariance] [--recompute none|sampling|all]
 
 Per preset (default: :data:`orbitgrasp.model.config.DEFAULT_PRESET`) and per ``k`` (default
 1 and 10): parameters, forward FLOPs (matmuls, counted analytically by
@@ -41,9 +41,10 @@ __all__ = ["ROOFLINE_GFLOPS", "main", "synthetic_neighbourhoods", "synthetic_sce
 #: Measured matmul rooflines of the project's 2-core CPU (machine notes), GFLOP/s.
 ROOFLINE_GFLOPS = {"fp32": 170.0, "bf16": 450.0}
 
-#: Checkpointing mode of the training-step measurement (see ``GraspQualityNet.set_checkpointing``):
-#: none, as the trainer runs (peak 2.7 GB for ``l3m2``; ``sampling`` 2.05 GB, ``all`` 1.23 GB).
-DEFAULT_CHECKPOINT = "none"
+#: Attention blocks recomputed in the training-step measurement's backward pass (as
+#: ``orbitgrasp train --recompute``; see ``GraspQualityNet.set_checkpointing``): none, as the
+#: trainer runs by default (peak 2.7 GB for ``l3m2``; ``sampling`` 2.05 GB, ``all`` 1.23 GB).
+DEFAULT_RECOMPUTE = "none"
 
 
 # --------------------------------------------------------------------------- inputs
@@ -130,7 +131,7 @@ def measure(
     dtype: str,
     repeat: int,
     backward: bool,
-    checkpoint: bool | str = True,
+    recompute: bool | str = True,
 ) -> dict:
     """One benchmark record (the keys of ``--json``)."""
     dev = torch.device(device)
@@ -166,8 +167,8 @@ def measure(
     }
     if backward:
         model.train()
-        model.set_checkpointing(checkpoint)
-        rec["checkpointing"] = checkpoint
+        model.set_checkpointing(recompute)
+        rec["recompute"] = recompute
 
         def step():
             model.zero_grad(set_to_none=True)
@@ -344,14 +345,11 @@ def _parser() -> argparse.ArgumentParser:
         "--no-backward", action="store_true", help="skip the forward+backward measurement"
     )
     ap.add_argument(
-        "--checkpoint",
-        choices=["all", "sampling", "none"],
-        default=DEFAULT_CHECKPOINT,
-        help="attention blocks recomputed in the training step's backward pass "
-        f"(GraspQualityNet.set_checkpointing; default {DEFAULT_CHECKPOINT})",
-    )
-    ap.add_argument(
-        "--no-checkpoint", action="store_true", help="same as --checkpoint none"
+        "--recompute",
+        choices=["none", "sampling", "all"],
+        default=DEFAULT_RECOMPUTE,
+        help="attention blocks recomputed in the training step's backward pass, as in "
+        f"orbitgrasp train (less memory, more time; default {DEFAULT_RECOMPUTE})",
     )
     ap.add_argument(
         "--component", choices=["so2"], help="time one component instead of the network"
@@ -457,7 +455,7 @@ def main(argv: list[str] | None = None) -> int:
                 dtype=args.dtype,
                 repeat=args.repeat,
                 backward=not args.no_backward and (k == 1 or args.k is not None),
-                checkpoint="none" if args.no_checkpoint else args.checkpoint,
+                recompute=args.recompute,
             )
             if args.json:
                 print(json.dumps(rec))
