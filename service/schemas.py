@@ -12,6 +12,16 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from orbitgrasp.model.collision import CollisionConfig
+from orbitgrasp.model.limits import (
+    MAX_APPROACH_CLEARANCE,
+    MAX_NUM_CENTERS,
+    MAX_ORBIT_SAMPLES,
+    MAX_TARGET_INDICES,
+    MAX_TOP_K,
+    MIN_NUM_CENTERS,
+    MIN_ORBIT_SAMPLES,
+    MIN_TOP_K,
+)
 
 __all__ = [
     "Box",
@@ -34,9 +44,6 @@ __all__ = [
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = tuple[Finite, Finite, Finite]
 Length = Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)]
-
-#: Most target indices a request may name.
-MAX_TARGET_INDICES = 300_000
 
 
 class _Strict(BaseModel):
@@ -111,10 +118,12 @@ class GraspOptions(_Strict):
 
     camera_position: Vec3 | None = Field(None, description="orients estimated normals towards the camera")
     workspace: Box | None = Field(None, description="crop the cloud to this box first")
-    num_centers: int = Field(10, ge=1, le=64, description="k neighbourhood centres")
-    orbit_samples: int = Field(36, ge=1, le=360, description="approach directions per point")
+    num_centers: int = Field(10, ge=MIN_NUM_CENTERS, le=MAX_NUM_CENTERS, description="k neighbourhood centres")
+    orbit_samples: int = Field(
+        36, ge=MIN_ORBIT_SAMPLES, le=MAX_ORBIT_SAMPLES, description="approach directions per point"
+    )
     min_quality: float = Field(0.5, ge=0.0, le=1.0, allow_inf_nan=False, description="drop grasps below this probability")
-    top_k: int = Field(20, ge=1, le=1000, description="return at most this many grasps")
+    top_k: int = Field(20, ge=MIN_TOP_K, le=MAX_TOP_K, description="return at most this many grasps")
     nms: NmsOptions = Field(default_factory=NmsOptions)
     max_approach_angle_deg: float | None = Field(
         None, gt=0.0, le=180.0, allow_inf_nan=False, description="drop approaches farther than this from straight down"
@@ -134,7 +143,7 @@ class GraspOptions(_Strict):
     approach_clearance: float = Field(
         CollisionConfig().approach_clearance,
         ge=0.0,
-        le=0.3,
+        le=MAX_APPROACH_CLEARANCE,
         allow_inf_nan=False,
         description="metres of approach, from the pre-grasp to the grasp, swept by the collision check "
         "(0: the grasp pose only); only used when collision_check is true",

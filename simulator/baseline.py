@@ -55,7 +55,7 @@ from orbitgrasp.model.orbit import (
     upward_approach_mask,
 )
 
-from .planners import NOTHING_TO_PLAN, PlanResult, empty_grasps
+from .plan_types import NOTHING_TO_PLAN, PlanResult, empty_grasps
 
 __all__ = ["BaselineConfig", "BaselinePlanner", "score_candidates"]
 

@@ -36,7 +36,8 @@ from .camera import Observation, multi_view, observe, random_view
 from .execution import ExecutionConfig, GraspOutcome, execute_grasp
 from .hand import Hand, resolve_hand_urdf
 from .objects import ObjectSet, resolve
-from .planners import GraspPlanner, make_planner
+from .plan_types import GraspPlanner
+from .planners import make_planner
 from .scene import TABLE_HEIGHT, Scene
 
 __all__ = [

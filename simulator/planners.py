@@ -25,9 +25,9 @@ towards its own point's camera. The service's request takes one camera, so
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -41,14 +41,26 @@ from orbitgrasp.model.cloud import (
     validate_points,
 )
 from orbitgrasp.model.detection import DetectionConfig, Detector, Grasps
-from orbitgrasp.model.errors import EmptyCloudError, InvalidInputError, NotEnoughPointsError
+from orbitgrasp.model.errors import EmptyCloudError, InvalidInputError
+from orbitgrasp.model.limits import (
+    MAX_APPROACH_CLEARANCE,
+    MAX_NUM_CENTERS,
+    MAX_ORBIT_SAMPLES,
+    MAX_TOP_K,
+    MIN_NUM_CENTERS,
+)
+
+from .baseline import BaselinePlanner
+from .plan_types import NOTHING_TO_PLAN, GraspPlanner, PlanResult, empty_grasps
 
 if TYPE_CHECKING:
     from typing_extensions import Self
 
-# BaselinePlanner is also importable from here (resolved lazily, see __getattr__).
+# The planner types (plan_types) and BaselinePlanner are also importable from here.
 __all__ = [
     "BENCHMARK_WORKSPACE",
+    "NOTHING_TO_PLAN",
+    "BaselinePlanner",
     "GraspPlanner",
     "HttpPlanner",
     "ModelPlanner",
@@ -60,57 +72,6 @@ __all__ = [
 
 #: The clutter-removal crop every planner applies by default.
 BENCHMARK_WORKSPACE = Workspace.benchmark()
-
-#: The errors that mean "nothing to grasp in this cloud" (an empty crop, too few points
-#: above the table) rather than a bug: planners answer them with no grasps.
-NOTHING_TO_PLAN = (EmptyCloudError, NotEnoughPointsError)
-
-
-@dataclass
-class PlanResult:
-    """What a planner returns for one cloud.
-
-    Attributes:
-        grasps: ranked grasps, best first (possibly none).
-        timing: seconds per stage; every planner reports ``total``.
-        info: planner-specific details: ``planner`` (its name); ``error`` when nothing
-            could be planned; ``cloud_points``, the size of the preprocessed cloud, where
-            known; the model card, preprocessing counts, ...
-    """
-
-    grasps: Grasps
-    timing: dict[str, float] = field(default_factory=dict)
-    info: dict[str, Any] = field(default_factory=dict)
-
-
-@runtime_checkable
-class GraspPlanner(Protocol):
-    """The benchmark's view of a planner."""
-
-    name: str
-
-    def plan(
-        self, points: np.ndarray, camera_position: np.ndarray, *, table_height: float
-    ) -> PlanResult:
-        """Grasps for ``points`` ``(N, 3)`` float32 (world, z-up, metres).
-
-        ``camera_position`` is ``(3,)`` or ``(N, 3)`` (per point); ``table_height`` is
-        the world z of the table plane: grasps keep their finger boxes above it.
-        """
-        ...
-
-
-def empty_grasps() -> Grasps:
-    """A :class:`Grasps` with no rows (the answer when nothing was found)."""
-    return Grasps(
-        positions=np.zeros((0, 3)),
-        rotations=np.zeros((0, 3, 3)),
-        widths=np.zeros(0),
-        qualities=np.zeros(0),
-        contacts=np.zeros((0, 3)),
-        normals=np.zeros((0, 3)),
-        scene_index=np.zeros(0, dtype=np.int64),
-    )
 
 
 def service_inputs(
@@ -248,13 +209,6 @@ class ModelPlanner:
 
 # --------------------------------------------------------------------------- http
 
-#: Service limits of the request fields (see the service's request schema).
-_MAX_TOP_K = 1000
-_MAX_CENTERS = 64
-_MAX_ORBIT = 360
-_MAX_APPROACH_CLEARANCE = 0.3
-
-
 class HttpPlanner:
     """A running OrbitGrasp service, through the client SDK.
 
@@ -314,14 +268,16 @@ class HttpPlanner:
                 unsupported.append("collision thresholds other than approach_clearance")
         if unsupported:
             raise ValueError(f"the service does not expose {', '.join(unsupported)}")
-        if not 1 <= num_centers <= _MAX_CENTERS:
-            raise ValueError(f"num_centers must lie in [1, {_MAX_CENTERS}], got {num_centers}")
-        if self.config.orbit_samples > _MAX_ORBIT:
-            raise ValueError(f"orbit_samples must be <= {_MAX_ORBIT} for the service")
-        if self.config.top_k is not None and self.config.top_k > _MAX_TOP_K:
-            raise ValueError(f"top_k must be <= {_MAX_TOP_K} for the service")
-        if collision is not None and collision.approach_clearance > _MAX_APPROACH_CLEARANCE:
-            raise ValueError(f"approach_clearance must be <= {_MAX_APPROACH_CLEARANCE} m for the service")
+        if not MIN_NUM_CENTERS <= num_centers <= MAX_NUM_CENTERS:
+            raise ValueError(
+                f"num_centers must lie in [{MIN_NUM_CENTERS}, {MAX_NUM_CENTERS}], got {num_centers}"
+            )
+        if self.config.orbit_samples > MAX_ORBIT_SAMPLES:
+            raise ValueError(f"orbit_samples must be <= {MAX_ORBIT_SAMPLES} for the service")
+        if self.config.top_k is not None and self.config.top_k > MAX_TOP_K:
+            raise ValueError(f"top_k must be <= {MAX_TOP_K} for the service")
+        if collision is not None and collision.approach_clearance > MAX_APPROACH_CLEARANCE:
+            raise ValueError(f"approach_clearance must be <= {MAX_APPROACH_CLEARANCE} m for the service")
         self.url = url
         self.num_centers = num_centers
         self.workspace = workspace
@@ -363,7 +319,7 @@ class HttpPlanner:
                 num_centers=self.num_centers,
                 orbit_samples=self.config.orbit_samples,
                 min_quality=self.config.min_quality,
-                top_k=self.config.top_k or _MAX_TOP_K,
+                top_k=self.config.top_k or MAX_TOP_K,
                 table_height=float(table_height),
                 collision_check=self.config.collision is not None,
                 approach_clearance=None if collision is None else collision.approach_clearance,
@@ -418,15 +374,6 @@ def _match_rows(contacts: np.ndarray, cloud: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- factory
 
 
-def __getattr__(name: str) -> Any:
-    # BaselinePlanner lives in .baseline, which imports this module: resolve it lazily.
-    if name == "BaselinePlanner":
-        from .baseline import BaselinePlanner
-
-        return BaselinePlanner
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
 def make_planner(spec: str, **kwargs: Any) -> GraspPlanner:
     """A planner from a spec string; ``kwargs`` go to its constructor.
 
@@ -443,8 +390,6 @@ def make_planner(spec: str, **kwargs: Any) -> GraspPlanner:
     if low == "model":
         return ModelPlanner(**kwargs)
     if low == "baseline":
-        from .baseline import BaselinePlanner
-
         return BaselinePlanner(**kwargs)
     if low.startswith(("http://", "https://")):
         return HttpPlanner(s, **kwargs)

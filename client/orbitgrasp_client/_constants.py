@@ -21,3 +21,15 @@ BINARY_MIN_POINTS = 1000
 
 JSON_TYPE = "application/json"
 OCTET_TYPE = "application/octet-stream"
+
+#: The service's request limits (a copy of ``orbitgrasp.model.limits``, which the client
+#: cannot import; a test of the server's repository checks that the two agree).
+MIN_NUM_CENTERS = 1
+MAX_NUM_CENTERS = 64
+MIN_ORBIT_SAMPLES = 1
+MAX_ORBIT_SAMPLES = 360
+MIN_TOP_K = 1
+MAX_TOP_K = 1000
+#: Metres.
+MAX_APPROACH_CLEARANCE = 0.3
+MAX_TARGET_INDICES = 300_000
