@@ -10,6 +10,10 @@ import argparse
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def _serve(args: argparse.Namespace) -> int:
@@ -114,61 +118,27 @@ def _vec3(text: str) -> tuple[float, float, float]:
         raise argparse.ArgumentTypeError(f"expected x,y,z, got {text!r}") from None
 
 
-_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+def read_cloud(path: Path) -> np.ndarray:
+    """``(N, 3)`` float32 points (z-up, metres) of a cloud file.
 
+    The client's reader, :func:`orbitgrasp_client.io.read_cloud`, by suffix: ``.ply``
+    (ascii or binary, vertex ``x y z``), ``.pcd``, ``.npz`` (array ``points``) or ``.npy``
+    (``(N, 3)`` or ``(N, 6)``); rows with a non-finite coordinate are dropped and nothing
+    is unpickled. Normals in the file are not used (the detector estimates its own).
 
-def read_cloud(path: Path):
-    """``(N, 3)`` float32 points of a ``.npy`` ``(N, >=3)``, an ``.npz`` (array ``points``, or
-    its only array) or a ``.ply`` whose first element is ``vertex`` with scalar ``x y z``
-    (ascii or binary); nothing is unpickled."""
+    Raises:
+        ValueError: the file cannot be read as a cloud (the message names it).
+    """
     import numpy as np
 
-    suffix = path.suffix.lower()
-    if suffix in (".npy", ".npz"):
-        data = np.load(path, allow_pickle=False)
-        if suffix == ".npz":
-            with data:
-                names = data.files
-                if "points" not in names and len(names) != 1:
-                    raise ValueError(f"{path}: expected an array 'points' or a single array, found {names}")
-                data = data["points" if "points" in names else names[0]]
-    elif suffix == ".ply":
-        raw = path.read_bytes()
-        end = raw.find(b"end_header")
-        if not raw.startswith(b"ply") or end < 0:
-            raise ValueError(f"{path}: not a PLY file")
-        header = raw[:end].decode("ascii", "replace").splitlines()
-        body = raw[raw.index(b"\n", end) + 1:]
-        fmt = next((line.split()[1] for line in header if line.startswith("format")), "")
-        elements = [line.split() for line in header if line.startswith(("element", "property"))]
-        if not elements or elements[0][:2] != ["element", "vertex"]:
-            raise ValueError(f"{path}: the first PLY element must be 'vertex'")
-        count, props = int(elements[0][2]), []
-        for item in elements[1:]:
-            if item[0] == "element":
-                break
-            if item[1] == "list" or item[1] not in _PLY_TYPES:
-                raise ValueError(f"{path}: unsupported vertex property {' '.join(item)}")
-            props.append((item[2], _PLY_TYPES[item[1]]))
-        if fmt == "ascii":
-            rows = body.decode("ascii").split("\n")[:count]
-            table = np.array([row.split()[: len(props)] for row in rows], dtype=np.float64)
-            data = table[:, [[name for name, _ in props].index(c) for c in "xyz"]]
-        elif fmt in ("binary_little_endian", "binary_big_endian"):
-            order = "<" if fmt == "binary_little_endian" else ">"
-            dtype = np.dtype([(name, order + t) for name, t in props])
-            table = np.frombuffer(body, dtype=dtype, count=count)
-            data = np.stack([table[c] for c in "xyz"], axis=1)
-        else:
-            raise ValueError(f"{path}: unsupported PLY format {fmt!r}")
-    else:
-        raise ValueError(f"{path}: expected a .npy, .npz or .ply file")
-    data = np.asarray(data)
-    if data.ndim != 2 or data.shape[1] < 3 or data.dtype.kind not in "fiu":
-        raise ValueError(f"{path}: expected numeric points of shape (N, 3), got {data.dtype} {data.shape}")
-    return np.ascontiguousarray(data[:, :3], dtype=np.float32)
+    try:
+        from orbitgrasp_client.io import read_cloud as read_cloud_file
+    except ImportError as exc:
+        raise ImportError(
+            "reading clouds needs the client package orbitgrasp-client "
+            "(pip install -e client, or the sim extra)"
+        ) from exc
+    return np.ascontiguousarray(read_cloud_file(path).points, dtype=np.float32)
 
 
 def _detect(args: argparse.Namespace, **kwargs):
@@ -234,7 +204,7 @@ def render_parser() -> argparse.ArgumentParser:
 
     def cloud_command(name: str, help_text: str) -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text)
-        p.add_argument("cloud", type=Path, help="point cloud: .npy / .npz (N x 3, z-up, metres) or .ply")
+        p.add_argument("cloud", type=Path, help="point cloud, z-up, metres: .ply, .pcd, .npz (array points) or .npy (N x 3)")
         p.add_argument("--out", type=Path, required=True, help="PNG to write")
         p.add_argument("--model", type=Path, default=None, help="weights (.safetensors); default: the bundled model")
         p.add_argument("--camera", type=_vec3, default=None, metavar="X,Y,Z",

@@ -224,8 +224,28 @@ def test_read_cloud_reads_npy_npz_and_ply(tmp_path: Path) -> None:
     (tmp_path / "bad.ply").write_text("ply\nformat ascii 1.0\nelement face 1\nend_header\n")
     with pytest.raises(ValueError, match="vertex"):
         read_cloud(tmp_path / "bad.ply")
-    with pytest.raises(ValueError, match=r"\.npy, \.npz or \.ply"):
+    with pytest.raises(ValueError, match="unknown cloud format '.txt'"):
         read_cloud(tmp_path / "c.txt")
+
+
+def test_read_cloud_is_the_clients_reader(tmp_path: Path) -> None:
+    # The command reads what orbitgrasp_client.io reads, as float32: vertices after
+    # another element, NaN rows dropped, PCD files.
+    from orbitgrasp_client.io import read_cloud as client_read_cloud
+
+    pts = np.random.default_rng(1).uniform(-1, 1, size=(20, 3)).astype(np.float32)
+    pts[3] = np.nan
+    text = "ply\nformat ascii 1.0\nelement camera 1\nproperty float f\nelement vertex 20\n" \
+           "property float x\nproperty float y\nproperty float z\nend_header\n1.5\n"
+    (tmp_path / "v.ply").write_text(text + "\n".join(" ".join(f"{v:.9g}" for v in p) for p in pts) + "\n")
+    pcd = "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 20\nHEIGHT 1\n" \
+          "POINTS 20\nDATA binary\n"
+    (tmp_path / "v.pcd").write_bytes(pcd.encode() + pts.astype("<f4").tobytes())
+    for name in ("v.ply", "v.pcd"):
+        got = read_cloud(tmp_path / name)
+        assert got.dtype == np.float32 and got.shape == (19, 3)
+        np.testing.assert_array_equal(got, client_read_cloud(tmp_path / name).points.astype(np.float32))
+        np.testing.assert_allclose(got, np.delete(pts, 3, axis=0), atol=1e-6)
 
 
 def test_render_cli_grasps_sphere_and_benchmark(tmp_path: Path, capsys) -> None:
