@@ -25,14 +25,15 @@ from __future__ import annotations
 
 import asyncio
 import io
+import threading
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import orjson
 from pydantic import ValidationError
-from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect, Request
 from starlette.responses import Response
 
@@ -45,15 +46,20 @@ __all__ = [
     "NPY_TYPE",
     "OCTET_TYPE",
     "QUERY_PARAMETERS",
-    "call_from_request",
+    "BodyBudget",
+    "RawRequest",
     "decode_float32",
     "encode_float32",
     "http_response",
+    "json_point_bound",
     "options_from_query",
     "parse_float32_body",
     "parse_json_request",
     "parse_npy_body",
+    "parse_request",
+    "precheck",
     "read_body",
+    "read_request",
 ]
 
 JSON_TYPE = "application/json"
@@ -97,43 +103,161 @@ BODY_PARAMETERS = ("columns",)
 # --------------------------------------------------------------------------- body
 
 
-async def read_body(request: Request, *, max_bytes: int, timeout_s: float) -> bytes:
-    """The whole body, refusing more than ``max_bytes`` (413) or a body slower than ``timeout_s`` (408)."""
+class BodyBudget:
+    """Bytes of request bodies held at once (being received or parsed), bounded by ``limit``.
+
+    Each HTTP request reserves its body's bytes as they arrive (all of a declared
+    ``Content-Length`` at once) and gives them back when it is answered; a body that
+    would take the total past ``limit`` gets a 503 with ``Retry-After`` before more of
+    it is read.
+    """
+
+    def __init__(self, limit: int, retry_after_s: int = 1) -> None:
+        self.limit = int(limit)
+        self.retry_after_s = retry_after_s
+        self._held = 0
+        self._lock = threading.Lock()
+
+    @property
+    def held(self) -> int:
+        return self._held
+
+    def reserve(self, n: int) -> None:
+        with self._lock:
+            if self._held + n > self.limit:
+                raise ServiceError(
+                    503,
+                    f"the service is receiving {self._held} bytes of request bodies; {n} more would pass its "
+                    f"limit of {self.limit} bytes (max_inflight_body_bytes); retry after {self.retry_after_s} s",
+                    headers={"Retry-After": str(self.retry_after_s)},
+                )
+            self._held += n
+
+    def release(self, n: int) -> None:
+        with self._lock:
+            self._held -= n
+
+
+@dataclass
+class RawRequest:
+    """An HTTP request's body and what is needed to parse it, read but not yet decoded.
+
+    ``reserved`` bytes of a :class:`BodyBudget` are held until :meth:`release`.
+    """
+
+    body: bytearray
+    media: str
+    query: list[tuple[str, str]]
+    received: float
+    budget: BodyBudget | None = None
+    reserved: int = 0
+
+    def release(self) -> None:
+        if self.budget is not None and self.reserved:
+            self.budget.release(self.reserved)
+            self.reserved = 0
+
+
+async def read_body(
+    request: Request, *, max_bytes: int, timeout_s: float, budget: BodyBudget | None = None
+) -> tuple[bytearray, int]:
+    """``(body, bytes reserved in budget)``: the whole body, refusing more than ``max_bytes``
+    (413), a body slower than ``timeout_s`` (408) or one the budget cannot hold (503).
+
+    With a ``Content-Length`` the body is received into one buffer of that size (no
+    copies); the caller releases the reservation (also when this raises, it is released here).
+    """
     declared = request.headers.get("content-length")
+    size: int | None = None
     if declared is not None:
         try:
             size = int(declared)
         except ValueError:
             raise ServiceError(400, "content-length is not an integer", field="content-length") from None
+        if size < 0:
+            raise ServiceError(400, "content-length is negative", field="content-length")
         if size > max_bytes:
             raise ServiceError(
                 413, f"body of {size} bytes exceeds the limit of {max_bytes} bytes (max_body_bytes)", field="body"
             )
-    chunks, total = [], 0
+    reserved = 0
+
+    def reserve(n: int) -> None:
+        nonlocal reserved
+        if budget is not None and n > 0:
+            budget.reserve(n)
+            reserved += n
+
+    buffer = bytearray(size) if size is not None else bytearray()
+    total = 0
 
     async def _collect() -> None:
         nonlocal total
         async for chunk in request.stream():
-            total += len(chunk)
-            if total > max_bytes:
+            if not chunk:
+                continue
+            end = total + len(chunk)
+            if end > max_bytes or (size is not None and end > size):
+                limit = max_bytes if size is None or end > max_bytes else size
                 raise ServiceError(
-                    413, f"body exceeds the limit of {max_bytes} bytes (max_body_bytes)", field="body"
+                    413, f"body exceeds the limit of {limit} bytes "
+                    f"({'max_body_bytes' if limit == max_bytes else 'content-length'})", field="body"
                 )
-            chunks.append(chunk)
+            if size is None:
+                reserve(len(chunk))
+                buffer.extend(chunk)
+            else:
+                buffer[total:end] = chunk
+            total = end
 
     try:
+        if size is not None:
+            reserve(size)
         await asyncio.wait_for(_collect(), timeout_s)
-    except asyncio.TimeoutError:
-        raise ServiceError(408, f"body not received within {timeout_s:g} s (body_timeout_s)", field="body") from None
-    except ClientDisconnect:
-        raise ServiceError(400, "client disconnected while sending the body", field="body") from None
-    return b"".join(chunks)
+    except BaseException as exc:
+        if budget is not None and reserved:
+            budget.release(reserved)
+        if isinstance(exc, asyncio.TimeoutError):
+            raise ServiceError(408, f"body not received within {timeout_s:g} s (body_timeout_s)", field="body") from None
+        if isinstance(exc, ClientDisconnect):
+            raise ServiceError(400, "client disconnected while sending the body", field="body") from None
+        raise
+    if size is not None and total != size:
+        if budget is not None and reserved:
+            budget.release(reserved)
+        raise ServiceError(400, f"body ended after {total} of {size} bytes (content-length)", field="body")
+    return buffer, reserved
 
 
-def parse_json_request(body: bytes) -> tuple[np.ndarray, np.ndarray | None, GraspOptions]:
-    """``(points (N, 3) float32, normals or None, options)`` from a JSON body (422 on any problem)."""
+#: Arrays a JSON request may hold besides its points and normals (the outer arrays,
+#: camera position, boxes, gripper sizes, target indices), with room to spare.
+_OTHER_JSON_ARRAYS = 16
+
+
+def json_point_bound(body: bytes | bytearray, max_points: int) -> None:
+    """Refuse (422) a JSON body that holds too many arrays to fit ``max_points`` points.
+
+    Every point and every normal is one JSON array, so a body with more than
+    ``2 * max_points`` arrays and a few more holds more than ``max_points`` points (the
+    normals must match the points). Counting ``[`` is one pass in C: a 32 MiB body of
+    4M points is refused in milliseconds, before it is parsed.
+    """
+    arrays = body.count(b"[")
+    if arrays > 2 * max_points + _OTHER_JSON_ARRAYS:
+        raise ServiceError(
+            422,
+            f"points: more than the limit of {max_points} points (max_points): the JSON body holds {arrays} arrays",
+            field="points",
+        )
+
+
+def parse_json_request(body: bytes | bytearray) -> tuple[np.ndarray, np.ndarray | None, GraspOptions]:
+    """``(points (N, 3) float32, normals or None, options)`` from a JSON body (422 on any problem).
+
+    Strict: numbers must be JSON numbers (``"0.1"`` and ``true`` are refused).
+    """
     try:
-        req = GraspRequest.model_validate_json(body)
+        req = GraspRequest.model_validate_json(body, strict=True)  # numbers must be JSON numbers
     except ValidationError as exc:
         raise validation_error(exc) from None
     points = np.asarray(req.points, dtype=np.float64).reshape(-1, 3)
@@ -163,7 +287,7 @@ def _split_columns(data: np.ndarray, what: str) -> tuple[np.ndarray, np.ndarray 
     return points, normals
 
 
-def parse_float32_body(body: bytes, columns: int) -> tuple[np.ndarray, np.ndarray | None]:
+def parse_float32_body(body: bytes | bytearray, columns: int) -> tuple[np.ndarray, np.ndarray | None]:
     """Raw little-endian float32 rows of ``columns`` (3 or 6) values: ``(points, normals or None)``."""
     if columns not in (3, 6):
         raise ServiceError(422, f"columns: must be 3 or 6, got {columns}", field="columns")
@@ -180,43 +304,54 @@ def parse_float32_body(body: bytes, columns: int) -> tuple[np.ndarray, np.ndarra
     return _split_columns(data, "the float32 rows")
 
 
-def npy_shape(body: bytes) -> tuple[tuple[int, ...], np.dtype]:
-    """Shape and dtype from a ``.npy`` header, checked against the body's length (no data read)."""
-    stream = io.BytesIO(body)
+#: Bytes of a ``.npy`` file read for its header (the format keeps headers far shorter).
+_NPY_HEADER_MAX = 1 << 16
+
+
+def npy_header(body: bytes | bytearray) -> tuple[tuple[int, ...], np.dtype, bool, int]:
+    """``(shape, dtype, fortran_order, data offset)`` of a ``.npy`` body, checked against
+    its length (no data read, no copy of the body)."""
+    stream = io.BytesIO(bytes(body[:_NPY_HEADER_MAX]))
     try:
         version = np.lib.format.read_magic(stream)
         if version == (1, 0):
-            shape, _fortran, dtype = np.lib.format.read_array_header_1_0(stream)
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(stream)
         elif version in ((2, 0), (3, 0)):
-            shape, _fortran, dtype = np.lib.format.read_array_header_2_0(stream)
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(stream)
         else:
             raise ValueError(f"unsupported .npy version {version}")
     except Exception as exc:  # a malformed header: numpy raises ValueError, SyntaxError, EOFError...
         raise ServiceError(422, f"body: not a valid .npy file: {exc}", field="body") from None
     if dtype.hasobject or dtype.kind != "f" or dtype.itemsize not in (4, 8):
         raise ServiceError(422, f"body: the .npy array must be float32 or float64, got {dtype}", field="body")
+    offset = stream.tell()
     count = int(np.prod(shape, dtype=np.int64)) if len(shape) else 1
-    if len(body) - stream.tell() != count * dtype.itemsize:
+    if len(body) - offset != count * dtype.itemsize:
         raise ServiceError(
             422,
             f"body: the .npy header declares {shape} {dtype} ({count * dtype.itemsize} bytes), "
-            f"the body holds {len(body) - stream.tell()} bytes of data",
+            f"the body holds {len(body) - offset} bytes of data",
             field="body",
         )
-    return tuple(int(s) for s in shape), dtype
+    return tuple(int(s) for s in shape), dtype, bool(fortran), offset
 
 
-def parse_npy_body(body: bytes, max_points: int) -> tuple[np.ndarray, np.ndarray | None]:
-    """A ``.npy`` body: ``(points, normals or None)``; pickles refused."""
-    shape, _ = npy_shape(body)
+def npy_shape(body: bytes | bytearray) -> tuple[tuple[int, ...], np.dtype]:
+    """Shape and dtype from a ``.npy`` header, checked against the body's length (no data read)."""
+    shape, dtype, _fortran, _offset = npy_header(body)
+    return shape, dtype
+
+
+def parse_npy_body(body: bytes | bytearray, max_points: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """A ``.npy`` body: ``(points, normals or None)``; nothing is unpickled (the array is
+    read straight from the body's buffer after its header has been checked)."""
+    shape, dtype, fortran, offset = npy_header(body)
     if len(shape) != 2 or shape[1] not in (3, 6):
         raise ServiceError(422, f"body: the .npy array must have shape (N, 3) or (N, 6), got {shape}", field="body")
     check_point_count(shape[0], max_points)
-    try:
-        data = np.load(io.BytesIO(body), allow_pickle=False)
-    except Exception as exc:  # checked above; anything left is a malformed file
-        raise ServiceError(422, f"body: not a valid .npy file: {exc}", field="body") from None
-    return _split_columns(np.asarray(data), "the .npy array")
+    data = np.frombuffer(body, dtype=dtype, count=shape[0] * shape[1], offset=offset)
+    data = data.reshape(shape, order="F" if fortran else "C")
+    return _split_columns(data, "the .npy array")
 
 
 def check_point_count(n: int, max_points: int) -> None:
@@ -291,41 +426,64 @@ def _media_type(request: Request) -> str:
     return value.split(";", 1)[0].strip().lower()
 
 
-async def call_from_request(
-    request: Request, *, max_body_bytes: int, body_timeout_s: float, max_points: int
-) -> DetectCall:
-    """The :class:`DetectCall` of an HTTP request (any of the three bodies); 4xx on any problem."""
+async def read_request(
+    request: Request, *, max_body_bytes: int, body_timeout_s: float, budget: BodyBudget | None = None
+) -> RawRequest:
+    """The body and query of an HTTP request, read but not decoded (4xx/503 on a body
+    that is too large, too slow or beyond the budget). Call :meth:`RawRequest.release`
+    when the request is answered."""
     received = request.scope.get("state", {}).get("received") or time.perf_counter()
-    body = await read_body(request, max_bytes=max_body_bytes, timeout_s=body_timeout_s)
-    media = _media_type(request)
-    query = request.query_params.multi_items()
-    if media == JSON_TYPE or media.endswith("+json"):
-        if query:
-            name = query[0][0]
+    body, reserved = await read_body(request, max_bytes=max_body_bytes, timeout_s=body_timeout_s, budget=budget)
+    return RawRequest(body, _media_type(request), request.query_params.multi_items(), received, budget, reserved)
+
+
+def precheck(raw: RawRequest, max_points: int) -> None:
+    """The checks that cost no parsing (content type, where the options are, point counts):
+    run before admission, so that an oversized cloud is refused at once."""
+    if raw.media == JSON_TYPE or raw.media.endswith("+json"):
+        if raw.query:
+            name = raw.query[0][0]
             raise ServiceError(
                 422, f"{name}: query parameters are for binary bodies; put options in the JSON body", field=name
             )
-        points, normals, options = await run_in_threadpool(parse_json_request, body)
-    elif media in BINARY_TYPES:
-        options, columns = options_from_query(query)
-        if media == OCTET_TYPE:
-            if columns in (3, 6):
-                check_point_count(len(body) // (4 * columns), max_points)
-            points, normals = parse_float32_body(body, columns)
-        else:
-            points, normals = parse_npy_body(body, max_points)
+        json_point_bound(raw.body, max_points)
+    elif raw.media == OCTET_TYPE:
+        columns = dict(raw.query).get("columns", "3")
+        if columns in ("3", "6"):
+            check_point_count(len(raw.body) // (4 * int(columns)), max_points)
+    elif raw.media == NPY_TYPE:
+        shape, _ = npy_shape(raw.body)
+        if len(shape) == 2:
+            check_point_count(shape[0], max_points)
     else:
         raise ServiceError(
             415,
-            f"content-type: {media!r} is not supported; use {JSON_TYPE}, {OCTET_TYPE} or {NPY_TYPE}",
+            f"content-type: {raw.media!r} is not supported; use {JSON_TYPE}, {OCTET_TYPE} or {NPY_TYPE}",
             field="content-type",
         )
+
+
+def parse_request(raw: RawRequest, max_points: int) -> DetectCall:
+    """The :class:`DetectCall` of a read request (any of the three bodies); 4xx on any
+    problem. The costly part (JSON validation): run it on a worker thread."""
+    precheck(raw, max_points)
+    if raw.media in BINARY_TYPES:
+        options, columns = options_from_query(raw.query)
+        if raw.media == OCTET_TYPE:
+            points, normals = parse_float32_body(raw.body, columns)
+        else:
+            points, normals = parse_npy_body(raw.body, max_points)
+    else:
+        points, normals, options = parse_json_request(raw.body)
     check_point_count(points.shape[0], max_points)
-    return DetectCall(points, normals, options, received=received, parse_seconds=time.perf_counter() - received)
+    return DetectCall(points, normals, options, received=raw.received, parse_seconds=time.perf_counter() - raw.received)
 
 
-def http_response(call: DetectCall, outcome: Outcome, card: dict[str, Any], request_id: str) -> Response:
-    """The JSON answer, with the stage times also in a ``Server-Timing`` header (milliseconds)."""
+def http_response(outcome: Outcome, card: dict[str, Any], request_id: str) -> Response:
+    """The JSON answer to ``outcome.call``, with the stage times also in a ``Server-Timing``
+    header (milliseconds)."""
+    call = outcome.call
+    assert call is not None, "an outcome from Predictor.detect_request carries its call"
     outcome.timing = {"parse": call.parse_seconds, "total": time.perf_counter() - call.received}
     payload = response_payload(outcome, call.options, card, request_id)
     content = orjson.dumps(payload)

@@ -50,6 +50,7 @@ class Outcome:
     batch_requests: int
     batch_neighbourhoods: int
     timing: dict[str, float] = field(default_factory=dict)
+    call: DetectCall | None = None  # the request it answers (parsed inside the predictor)
 
 
 def _workspace(box: Box | None) -> Workspace | None:

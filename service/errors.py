@@ -7,7 +7,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-__all__ = ["MAX_ERRORS", "Overloaded", "ServiceError", "as_service_error", "validation_error"]
+__all__ = ["MAX_ERRORS", "DeadlineExceeded", "Overloaded", "ServiceError", "as_service_error", "validation_error"]
 
 #: At most this many problems are listed in one error response.
 MAX_ERRORS = 20
@@ -56,6 +56,25 @@ class Overloaded(ServiceError):
         self.retry_after_s = retry_after_s
 
 
+class DeadlineExceeded(ServiceError):
+    """A request that did not finish within its deadline: 503 with ``Retry-After``.
+
+    ``source`` names what set the deadline: the service's ``request_timeout_s`` or the
+    caller's (the ``X-Request-Timeout`` header, the gRPC deadline).
+    """
+
+    def __init__(self, seconds: float, source: str, retry_after_s: int) -> None:
+        super().__init__(
+            503,
+            f"the request did not finish within its deadline of {seconds:g} s ({source}); "
+            "ask for less work (num_centers, orbit_samples) or allow more time",
+            field=None if source == "request_timeout_s" else source,
+            headers={"Retry-After": str(retry_after_s)},
+        )
+        self.seconds = seconds
+        self.source = source
+
+
 def _dotted(loc: Iterable[Any]) -> str:
     return ".".join(str(x) for x in loc)
 
@@ -73,22 +92,26 @@ def validation_error(
     for e in raw[:MAX_ERRORS]:
         loc = tuple(prefix) + tuple(e.get("loc", ()))
         name = rename(loc) if rename is not None else _dotted(loc)
+        if not name and e.get("type") == "json_invalid":
+            name = "body"
         items.append({"field": name or None, "message": f"{name}: {e['msg']}" if name else e["msg"]})
     more = f" (and {len(raw) - MAX_ERRORS} more)" if len(raw) > MAX_ERRORS else ""
     detail = "; ".join(i["message"] for i in items[:3]) + (f"; ... {len(raw)} problems" if len(raw) > 3 else "") + more
     return ServiceError(422, detail or "invalid request", field=items[0]["field"] if items else None, errors=items)
 
 
-def as_service_error(exc: Exception) -> ServiceError | None:
-    """The answer to an exception raised while serving: a ServiceError as it is, the model's
-    input errors (:class:`~orbitgrasp.model.errors.OrbitGraspError`, any ``ValueError`` from
-    a configuration check) as 422; ``None`` for anything else (a bug: 500)."""
+def as_service_error(exc: BaseException) -> ServiceError | None:
+    """The answer to an exception raised while serving: a ServiceError as it is, pydantic's
+    validation errors and the model's input errors
+    (:class:`~orbitgrasp.model.errors.OrbitGraspError`) as 422; ``None`` for anything
+    else, a ``ValueError`` from deep in the model included: that is a bug, answered with
+    a 500 and logged with its traceback."""
     from orbitgrasp.model.errors import OrbitGraspError
 
     if isinstance(exc, ServiceError):
         return exc
+    if isinstance(exc, ValidationError):
+        return validation_error(exc)
     if isinstance(exc, OrbitGraspError):
         return ServiceError(422, f"{exc.field}: {exc}", field=exc.field, errors=[{"field": exc.field, "message": str(exc)}])
-    if isinstance(exc, ValueError):
-        return ServiceError(422, f"invalid input: {exc}")
     return None

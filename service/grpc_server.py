@@ -9,6 +9,7 @@ HTTP server (``grpc.aio``), started and stopped by the application's lifespan.
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import time
@@ -18,13 +19,11 @@ import grpc
 import numpy as np
 from pydantic import ValidationError
 
-from orbitgrasp.model.errors import OrbitGraspError
-
 from . import codec
 from ._proto import grasps_pb2, grasps_pb2_grpc
 from .core import DetectCall, response_payload
 from .deps import token_matches
-from .errors import ServiceError, validation_error
+from .errors import ServiceError, as_service_error, validation_error
 from .logs import new_request_id, request_id_var, valid_request_id
 from .metrics import Metrics
 from .predictor import Predictor
@@ -42,6 +41,8 @@ _STATUS = {
     413: grpc.StatusCode.RESOURCE_EXHAUSTED,
     415: grpc.StatusCode.INVALID_ARGUMENT,
     422: grpc.StatusCode.INVALID_ARGUMENT,
+    499: grpc.StatusCode.CANCELLED,
+    500: grpc.StatusCode.INTERNAL,
     503: grpc.StatusCode.UNAVAILABLE,
 }
 
@@ -135,23 +136,20 @@ class GraspServicer(grasps_pb2_grpc.GraspServiceServicer):
             ):
                 raise ServiceError(401, "authorization: a valid bearer token is required", field="authorization")
             return await work(rid, start)
-        except ServiceError as exc:
-            code = _STATUS.get(exc.status, grpc.StatusCode.INVALID_ARGUMENT)
-            if "Retry-After" in exc.headers:
-                context.set_trailing_metadata((("retry-after", exc.headers["Retry-After"]),))
-            await context.abort(code, exc.detail)
-        except OrbitGraspError as exc:
-            code = grpc.StatusCode.INVALID_ARGUMENT
-            await context.abort(code, f"{exc.field}: {exc}")
-        except ValueError as exc:
-            code = grpc.StatusCode.INVALID_ARGUMENT
-            await context.abort(code, f"invalid input: {exc}")
+        except asyncio.CancelledError:
+            code = grpc.StatusCode.CANCELLED  # the caller went away or its deadline passed
+            raise
         except Exception as exc:
             if isinstance(exc, grpc.aio.AbortError):
                 raise
-            code = grpc.StatusCode.INTERNAL
-            log.exception("unhandled error in %s", route)
-            await context.abort(code, "internal error; the request id is in the log")
+            err = as_service_error(exc)
+            if err is None:  # a bug, never the caller's fault
+                log.error("internal error in %s: %r", route, exc, exc_info=exc)
+                err = ServiceError(500, f"internal error (request id {rid}); the traceback is in the service's log")
+            code = _STATUS.get(err.status, grpc.StatusCode.INTERNAL if err.status >= 500 else grpc.StatusCode.INVALID_ARGUMENT)
+            if "Retry-After" in err.headers:
+                context.set_trailing_metadata((("retry-after", err.headers["Retry-After"]),))
+            await context.abort(code, err.detail)
         finally:
             seconds = time.perf_counter() - start
             self.metrics.in_flight.labels("grpc").dec()
@@ -163,12 +161,16 @@ class GraspServicer(grasps_pb2_grpc.GraspServiceServicer):
 
     async def Detect(self, request: Any, context: Any) -> Any:
         async def work(rid: str, start: float) -> Any:
-            options = options_from_proto(request)
-            points, normals = cloud_from_proto(request.cloud, self.settings.max_points)
-            parsed = time.perf_counter()
-            call = DetectCall(points, normals, options, received=start, parse_seconds=parsed - start)
-            outcome = await self.predictor.detect(call)
-            outcome.timing = {"parse": parsed - start, "total": time.perf_counter() - start}
+            def parse() -> DetectCall:
+                options = options_from_proto(request)
+                points, normals = cloud_from_proto(request.cloud, self.settings.max_points)
+                return DetectCall(points, normals, options, received=start, parse_seconds=time.perf_counter() - start)
+
+            remaining = context.time_remaining()
+            outcome = await self.predictor.detect_request(parse, timeout_s=remaining, timeout_source="grpc deadline")
+            call = outcome.call
+            options = call.options
+            outcome.timing = {"parse": call.parse_seconds, "total": time.perf_counter() - start}
             lean = options.model_copy(update={"return_coefficients": False, "return_point_quality": False})
             body = response_payload(outcome, lean, self.predictor.card, rid)
             det = outcome.detection

@@ -1,11 +1,22 @@
 """The service's one model instance, and the path of a request through it.
 
-``detect(call)``: admission (a bounded number of requests at once, else
+``detect(call)`` (or ``detect_request(parse)``, which also parses on a worker thread):
+admission (a bounded number of requests at once, else
 :class:`~orbitgrasp.service.errors.Overloaded`), then the pipeline's three steps of
 :class:`~orbitgrasp.model.detection.Detector`: ``prepare`` on a worker thread, ``predict``
 through the :class:`~orbitgrasp.service.batcher.Batcher` (one forward for the
 neighbourhoods of every request waiting), ``finish`` on a worker thread. HTTP, gRPC and
-the Ray Serve deployment all call :meth:`Predictor.detect`.
+the Ray Serve deployment all call it.
+
+Every request runs under a deadline (``request_timeout_s``, or the caller's own when
+shorter) and is answered by a 503 when it passes or when shutdown's drain deadline comes
+first. A request abandoned at any stage (its caller cancelled, a deadline, shutdown)
+stops at the next stage boundary: a stage not yet started never starts (a queued item
+never reaches a forward), and its admission slot is freed only when the stage it was in
+has finished, so the work in flight stays bounded by ``queue_size`` whatever callers do.
+:meth:`Predictor.problems` says why the predictor cannot serve (its batcher thread has
+died, a stage has run far past any request's deadline, it is closing); ``/readyz``
+answers 503 with them.
 """
 
 from __future__ import annotations
@@ -14,9 +25,8 @@ import asyncio
 import logging
 import threading
 import time
-from collections.abc import Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 from orbitgrasp.model.detection import DetectionConfig, Detector, Prepared
@@ -24,12 +34,50 @@ from orbitgrasp.model.synthetic import synthetic_depth_scene
 
 from .batcher import Batcher, BatcherClosed, BatchInfo
 from .core import DetectCall, Outcome, model_arguments
-from .errors import Overloaded, ServiceError
+from .errors import DeadlineExceeded, Overloaded, ServiceError
 from .metrics import Metrics
+from .settings import Settings
 
-__all__ = ["Predictor"]
+__all__ = ["Predictor", "Ticket"]
 
 log = logging.getLogger("orbitgrasp.service.predictor")
+
+
+class Ticket:
+    """One admitted request's hold on the predictor's capacity.
+
+    :meth:`track` records the stage future the request waits on; :meth:`close` frees the
+    slot at once when no stage is running, else when the running one finishes.
+    """
+
+    def __init__(self, release: Callable[[], None]) -> None:
+        self._release = release
+        self._stage: Future | None = None
+        self._lock = threading.Lock()
+        self._released = False
+
+    def track(self, future: Future) -> Future:
+        self._stage = future
+        return future
+
+    def _release_once(self, _future: Future | None = None) -> None:
+        with self._lock:
+            if self._released:
+                return
+            self._released = True
+        self._release()
+
+    def close(self) -> None:
+        stage = self._stage
+        if stage is None:
+            self._release_once()
+        else:  # called at once when the stage is done (or cancelled before it ran)
+            stage.add_done_callback(self._release_once)
+
+
+def _shutting_down(retry_after_s: int) -> ServiceError:
+    return ServiceError(503, "the service is shutting down; retry on another replica",
+                        headers={"Retry-After": str(retry_after_s)})
 
 
 class Predictor:
@@ -42,7 +90,11 @@ class Predictor:
         batch_max_size, batch_max_neighbourhoods, batch_max_delay_s: see :class:`Batcher`.
         queue_size: requests admitted at once; the next one gets :class:`Overloaded`.
         retry_after_s: the ``Retry-After`` of that 503.
-        workers: threads for ``prepare`` and ``finish``.
+        workers: threads for parsing, ``prepare`` and ``finish``.
+        request_timeout_s: the longest a request may take from admission to its answer
+            (a caller may ask for less); later it gets :class:`DeadlineExceeded` (503).
+        stall_after_s: a forward or worker stage running longer than this makes
+            :meth:`problems` report a stall (``None``: four times ``request_timeout_s``).
     """
 
     def __init__(
@@ -57,17 +109,26 @@ class Predictor:
         queue_size: int = 32,
         retry_after_s: int = 1,
         workers: int = 2,
+        request_timeout_s: float = 60.0,
+        stall_after_s: float | None = None,
     ) -> None:
+        if request_timeout_s <= 0:
+            raise ValueError(f"request_timeout_s must be > 0, got {request_timeout_s}")
         self.detector = detector
         self.card = card
         self.metrics = metrics or Metrics()
         self.queue_size = queue_size
         self.retry_after_s = retry_after_s
+        self.request_timeout_s = float(request_timeout_s)
+        self.stall_after_s = 4.0 * self.request_timeout_s if stall_after_s is None else float(stall_after_s)
         self._lock = threading.Lock()
         self._admitted = 0
         self._preparing = 0
         self._closed = False
         self._idle = threading.Condition(self._lock)
+        self._running: dict[int, tuple[str, float]] = {}  # worker stages: id -> (name, start)
+        self._stop_event: asyncio.Event | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="orbitgrasp-worker")
         self.batcher = Batcher(
             self._forward,
@@ -76,6 +137,23 @@ class Predictor:
             max_delay_s=batch_max_delay_s,
             pending=lambda: self._preparing,
             on_batch=self._record_batch,
+        )
+
+    @classmethod
+    def from_settings(cls, detector: Detector, card: dict[str, Any], settings: Settings,
+                      *, metrics: Metrics | None = None) -> Predictor:
+        """The predictor that ``settings`` describe (the HTTP app and the Ray replicas build it so)."""
+        return cls(
+            detector,
+            card,
+            metrics=metrics,
+            batch_max_size=settings.batch_max_size,
+            batch_max_neighbourhoods=settings.batch_max_neighbourhoods,
+            batch_max_delay_s=settings.batch_max_delay_ms / 1000.0,
+            queue_size=settings.queue_size,
+            retry_after_s=settings.retry_after_s,
+            workers=settings.prepare_workers,
+            request_timeout_s=settings.request_timeout_s,
         )
 
     # ------------------------------------------------------------------ model
@@ -97,69 +175,117 @@ class Predictor:
         (coefficients, _info) = self.batcher.submit(prepared.hoods, prepared.num_neighbourhoods).result()
         self.detector.finish(prepared, coefficients, config)
 
+    # ------------------------------------------------------------------ health
+    def problems(self) -> list[str]:
+        """Why the predictor cannot serve now; empty when it can."""
+        out = []
+        if self._closed:
+            out.append("the service is shutting down")
+        if not self.batcher.alive:
+            failure = self.batcher.failure
+            out.append("the batcher's thread has stopped" + (f" ({failure!r})" if failure is not None else ""))
+        forward = self.batcher.forward_seconds()
+        if forward > self.stall_after_s:
+            out.append(f"a network forward has run {forward:.0f} s (stall_after_s = {self.stall_after_s:g})")
+        now = time.perf_counter()
+        with self._lock:
+            running = list(self._running.values())
+        for name, started in running:
+            if now - started > self.stall_after_s:
+                out.append(f"a {name} stage has run {now - started:.0f} s (stall_after_s = {self.stall_after_s:g})")
+        return out
+
     # ------------------------------------------------------------------ admission
-    @contextmanager
-    def _admit(self) -> Iterator[None]:
+    def admit(self) -> Ticket:
+        """A slot for one request, or ``Overloaded`` / 503 (closing, batcher dead)."""
         with self._lock:
             if self._closed:
-                raise ServiceError(503, "the service is shutting down", headers={"Retry-After": str(self.retry_after_s)})
+                raise _shutting_down(self.retry_after_s)
+            if not self.batcher.alive:
+                raise ServiceError(503, "the predictor is not running (its batcher thread has stopped)",
+                                   headers={"Retry-After": str(self.retry_after_s)})
             if self._admitted >= self.queue_size:
                 self.metrics.rejected.labels("overload").inc()
                 raise Overloaded(self.queue_size, self.retry_after_s)
             self._admitted += 1
             self.metrics.queue_depth.set(self._admitted)
-        try:
-            yield
-        finally:
-            with self._lock:
-                self._admitted -= 1
-                self.metrics.queue_depth.set(self._admitted)
-                if self._admitted == 0:
-                    self._idle.notify_all()
+        return Ticket(self._release)
 
-    def _prepare(self, call: DetectCall) -> tuple[Prepared, DetectionConfig, float]:
-        started = time.perf_counter()
-        try:
-            kwargs, config = model_arguments(call)
-            return self.detector.prepare(call.points, **kwargs), config, started
-        finally:
-            with self._lock:
-                self._preparing -= 1
+    def _release(self) -> None:
+        with self._lock:
+            self._admitted -= 1
+            self.metrics.queue_depth.set(self._admitted)
+            if self._admitted == 0:
+                self._idle.notify_all()
 
     @property
     def depth(self) -> int:
-        """Requests admitted and not finished."""
+        """Requests admitted and not finished (abandoned ones until their running stage ends)."""
         return self._admitted
 
-    # ------------------------------------------------------------------ the path
-    async def detect(self, call: DetectCall) -> Outcome:
-        """Run ``call`` through the pipeline; raises ``Overloaded``, ``ServiceError`` or the model's errors."""
-        loop = asyncio.get_running_loop()
-        with self._admit():
+    # ------------------------------------------------------------------ stages
+    def _staged(self, name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def run(*args: Any) -> Any:
+            key = id(run)
             with self._lock:
-                self._preparing += 1
-            admitted = time.perf_counter()
-            prepared, config, started = await loop.run_in_executor(self._pool, self._prepare, call)
+                self._running[key] = (name, time.perf_counter())
             try:
-                future = self.batcher.submit(prepared.hoods, prepared.num_neighbourhoods)
-            except BatcherClosed:
-                raise ServiceError(503, "the service is shutting down") from None
-            coefficients, info = await asyncio.wrap_future(future)
-            handed = time.perf_counter()
+                return fn(*args)
+            finally:
+                with self._lock:
+                    self._running.pop(key, None)
 
-            def finish() -> tuple[Any, float]:
-                waited = time.perf_counter() - handed
-                return self.detector.finish(
-                    prepared,
-                    coefficients,
-                    config,
-                    return_coefficients=call.options.return_coefficients,
-                    inference_seconds=info.seconds,
-                ), waited
+        return run
 
-            detection, finish_wait = await loop.run_in_executor(self._pool, finish)
+    def _submit(self, ticket: Ticket, name: str, fn: Callable[..., Any], *args: Any) -> asyncio.Future:
+        try:
+            future = self._pool.submit(self._staged(name, fn), *args)
+        except RuntimeError:  # the pool has been shut down
+            raise _shutting_down(self.retry_after_s) from None
+        return asyncio.wrap_future(ticket.track(future))
+
+    def _prepare(self, call: DetectCall) -> tuple[Prepared, DetectionConfig, float]:
+        started = time.perf_counter()
+        kwargs, config = model_arguments(call)
+        return self.detector.prepare(call.points, **kwargs), config, started
+
+    def _end_preparing(self, _future: Future) -> None:
+        with self._lock:
+            self._preparing -= 1
+
+    async def _pipeline(self, parse: Callable[[], DetectCall], ticket: Ticket) -> Outcome:
+        call = await self._submit(ticket, "parse", parse)
+        parsed = time.perf_counter()
+        with self._lock:
+            self._preparing += 1
+        try:
+            future = self._pool.submit(self._staged("prepare", self._prepare), call)
+        except RuntimeError:
+            self._end_preparing(None)  # type: ignore[arg-type]
+            raise _shutting_down(self.retry_after_s) from None
+        future.add_done_callback(self._end_preparing)  # also when cancelled before it ran
+        prepared, config, started = await asyncio.wrap_future(ticket.track(future))
+        try:
+            batched = self.batcher.submit(prepared.hoods, prepared.num_neighbourhoods)
+        except BatcherClosed as exc:
+            raise ServiceError(503, f"the predictor is not running: {exc}",
+                               headers={"Retry-After": str(self.retry_after_s)}) from None
+        coefficients, info = await asyncio.wrap_future(ticket.track(batched))
+        handed = time.perf_counter()
+
+        def finish() -> tuple[Any, float]:
+            waited = time.perf_counter() - handed
+            return self.detector.finish(
+                prepared,
+                coefficients,
+                config,
+                return_coefficients=call.options.return_coefficients,
+                inference_seconds=info.seconds,
+            ), waited
+
+        detection, finish_wait = await self._submit(ticket, "finish", finish)
         # Waiting for a worker thread (before prepare and finish) and for the network.
-        queued = (started - admitted) + info.queued_seconds + finish_wait
+        queued = (started - parsed) + info.queued_seconds + finish_wait
         m = self.metrics.stage
         m.labels("parse").observe(call.parse_seconds)
         m.labels("preprocess").observe(detection.timing["preprocess"])
@@ -171,9 +297,85 @@ class Predictor:
             queue_seconds=queued,
             batch_requests=info.requests,
             batch_neighbourhoods=info.neighbourhoods,
+            call=call,
         )
 
+    # ------------------------------------------------------------------ the path
+    async def detect(self, call: DetectCall, *, timeout_s: float | None = None) -> Outcome:
+        """Run ``call`` through the pipeline (see :meth:`detect_request`)."""
+        return await self.detect_request(lambda: call, timeout_s=timeout_s)
+
+    async def detect_request(
+        self, parse: Callable[[], DetectCall], *, timeout_s: float | None = None, timeout_source: str = "timeout"
+    ) -> Outcome:
+        """Admit, parse (``parse()`` on a worker thread), prepare, predict, finish.
+
+        Args:
+            parse: builds the :class:`DetectCall` (decoding and validating the body); its
+                4xx errors come back as they are.
+            timeout_s: the caller's deadline in seconds from now; the predictor's
+                ``request_timeout_s`` applies when it is ``None`` or longer.
+            timeout_source: what set ``timeout_s`` (named in the 503).
+
+        Raises:
+            Overloaded: the queue is full. ServiceError: 503 when closing, at the drain
+            deadline, or :class:`DeadlineExceeded`; the parser's and the model's errors.
+        """
+        if timeout_s is None or timeout_s >= self.request_timeout_s:
+            budget, source = self.request_timeout_s, "request_timeout_s"
+        else:
+            budget, source = max(float(timeout_s), 0.0), timeout_source
+        ticket = self.admit()
+        stop = self._stop_waiter()
+        task = asyncio.ensure_future(self._pipeline(parse, ticket))
+        try:
+            done, _ = await asyncio.wait({task, stop}, timeout=budget, return_when=asyncio.FIRST_COMPLETED)
+        except BaseException:  # the caller was cancelled: abandon the pipeline
+            task.cancel()
+            raise
+        finally:
+            stop.cancel()
+            if not task.done():
+                task.cancel()
+                task.add_done_callback(_retrieve)
+            ticket.close()
+        if task in done:
+            return task.result()
+        if stop in done:
+            self.metrics.rejected.labels("shutdown").inc()
+            raise _shutting_down(self.retry_after_s)
+        self.metrics.rejected.labels("deadline").inc()
+        raise DeadlineExceeded(budget, source, self.retry_after_s)
+
+    def _stop_waiter(self) -> asyncio.Future:
+        loop = asyncio.get_running_loop()
+        if self._stop_event is None:
+            self._loop, self._stop_event = loop, asyncio.Event()
+        if self._loop is not loop:  # another loop (Ray Serve's): no drain deadline there
+            return loop.create_future()
+        return asyncio.ensure_future(self._stop_event.wait())
+
     # ------------------------------------------------------------------ shutdown
+    def begin_shutdown(self, drain_s: float) -> None:
+        """Refuse new requests; answer those still running after ``drain_s`` with a 503.
+
+        Call on the event loop that serves the requests (or from any thread: the drain
+        deadline is then set on that loop).
+        """
+        with self._lock:
+            self._closed = True
+        loop, event = self._loop, self._stop_event
+        if loop is None or event is None or loop.is_closed():
+            return
+        try:
+            running = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if running is loop:
+            loop.call_later(max(drain_s, 0.0), event.set)
+        else:
+            loop.call_soon_threadsafe(loop.call_later, max(drain_s, 0.0), event.set)
+
     def close(self, timeout: float = 30.0) -> None:
         """Refuse new requests, let admitted ones finish (up to ``timeout``), stop the threads."""
         deadline = time.monotonic() + timeout
@@ -183,6 +385,12 @@ class Predictor:
                 self._idle.wait(max(deadline - time.monotonic(), 0.0))
             left = self._admitted
         if left:
-            log.warning("closing with %d requests still running", left)
-        self.batcher.close(timeout=max(deadline - time.monotonic(), 1.0))
-        self._pool.shutdown(wait=True, cancel_futures=False)
+            log.warning("closing with %d requests' stages still running", left)
+        self.batcher.close(timeout=max(deadline - time.monotonic(), 0.1))
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _retrieve(task: asyncio.Future) -> None:
+    """Read an abandoned pipeline's outcome so that asyncio does not log it as lost."""
+    if not task.cancelled():
+        task.exception()

@@ -59,17 +59,8 @@ class GraspDeployment:
         s = self.settings
         detector, card = load_detector(s.model_path, device=s.device)
         self.card = {**card, "device": s.device}
-        self.predictor = Predictor(
-            detector,
-            self.card,
-            metrics=Metrics(),
-            batch_max_size=s.batch_max_size,
-            batch_max_neighbourhoods=s.batch_max_neighbourhoods,
-            batch_max_delay_s=s.batch_max_delay_ms / 1000.0,
-            queue_size=s.queue_size,
-            retry_after_s=s.retry_after_s,
-            workers=s.prepare_workers,
-        )
+        self.predictor = Predictor.from_settings(detector, self.card, s, metrics=Metrics())
+        self.body_budget = codec.BodyBudget(s.max_inflight_body_bytes, s.retry_after_s)
         if s.warm_up:
             self.predictor.warm_up()
 
@@ -90,8 +81,8 @@ class GraspDeployment:
         except Exception as exc:
             err = as_service_error(exc)
             if err is None:
-                log.exception("unhandled error")
-                err = ServiceError(500, "internal error; the request id is in the log")
+                log.error("internal error: %r", exc, exc_info=exc)
+                err = ServiceError(500, f"internal error (request id {rid}); the traceback is in the service's log")
             response = JSONResponse(err.body(rid), status_code=err.status, headers=err.headers)
         return response  # Ray Serve's proxy adds the X-Request-ID header
 
@@ -100,6 +91,10 @@ class GraspDeployment:
         if path == "/healthz" and method == "GET":
             return JSONResponse({"status": "ok"})
         if path == "/readyz" and method == "GET":
+            problems = self.predictor.problems()
+            if problems:
+                return JSONResponse({"status": "unavailable", "problems": problems}, status_code=503,
+                                    headers={"Retry-After": "5"})
             return JSONResponse({"status": "ready"})
         if path in ("/v1/model", "/v1/grasps", "/grasps") and self.settings.token is not None:
             if not token_matches(self.settings.token.get_secret_value(), request.headers.get("authorization")):
@@ -109,11 +104,15 @@ class GraspDeployment:
             return JSONResponse(self.card)
         if path in ("/v1/grasps", "/grasps") and method == "POST":
             s = self.settings
-            call = await codec.call_from_request(
-                request, max_body_bytes=s.max_body_bytes, body_timeout_s=s.body_timeout_s, max_points=s.max_points
+            raw = await codec.read_request(
+                request, max_body_bytes=s.max_body_bytes, body_timeout_s=s.body_timeout_s, budget=self.body_budget
             )
-            outcome = await self.predictor.detect(call)
-            return codec.http_response(call, outcome, self.card, rid)
+            try:
+                codec.precheck(raw, s.max_points)
+                outcome = await self.predictor.detect_request(lambda: codec.parse_request(raw, s.max_points))
+            finally:
+                raw.release()
+            return codec.http_response(outcome, self.card, rid)
         raise ServiceError(404, f"{method} {path}: no such route")
 
 

@@ -43,6 +43,18 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(32 * 1024 * 1024, ge=1024, description="larger request bodies get 413")
     max_points: int = Field(300_000, ge=1, description="clouds with more points get 422")
     body_timeout_s: float = Field(30.0, gt=0, description="a body not received within this gets 408")
+    header_timeout_s: float = Field(
+        10.0, gt=0, description="a connection that has not sent a request's complete headers within this is closed"
+    )
+    max_inflight_body_bytes: int = Field(
+        128 * 1024 * 1024, ge=1024,
+        description="request bodies being received or parsed at once, in bytes; a body beyond this gets 503",
+    )
+    request_timeout_s: float = Field(
+        60.0, gt=0, le=3600,
+        description="longest a detection may take once admitted; later it gets 503 (a client may ask for less "
+        "with the X-Request-Timeout header or a gRPC deadline)",
+    )
 
     # --- predictor and batcher
     batch_max_size: int = Field(8, ge=1, description="at most this many requests per network forward")

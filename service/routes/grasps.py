@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import math
 from typing import Any
 
 from fastapi import APIRouter, Depends, Request
@@ -9,6 +11,7 @@ from fastapi.responses import Response
 
 from .. import codec
 from ..deps import PredictorDep, SettingsDep, require_token
+from ..errors import ServiceError
 from ..schemas import ErrorResponse, GraspOptions, GraspResponse
 
 router = APIRouter(tags=["grasps"], dependencies=[Depends(require_token)])
@@ -40,8 +43,14 @@ without a prediction. The `Server-Timing` header repeats the stage times (millis
 
 **Errors**: 4xx with `ErrorResponse`, whose `detail` names the field and the limit: 413 body
 too large, 415 unsupported content type, 422 invalid input (shapes, NaN/inf, empty cloud, too
-many points, unknown fields, nothing above the table), 401 missing token, 503 queue full
-(with `Retry-After`).
+many points, unknown fields, nothing above the table), 401 missing token, 503 (with
+`Retry-After`) when the queue is full, too many bodies are being received at once, the
+request passed its deadline or the service is shutting down; 500 (with the request id) for
+an internal error.
+
+**Deadline**: a request runs for at most the service's `request_timeout_s`; the header
+`X-Request-Timeout: <seconds>` asks for less. A client that disconnects abandons its
+request (no further stage of it runs).
 """.strip()
 
 
@@ -115,22 +124,78 @@ RESPONSES: dict[int | str, dict[str, Any]] = {
         (413, "body too large"),
         (415, "unsupported content type"),
         (422, "invalid input (the field and the limit are named)"),
-        (503, "queue full or model loading (Retry-After)"),
+        (500, "internal error (the request id is in the log)"),
+        (503, "queue full, body budget full, deadline passed, shutting down or model loading (Retry-After)"),
     )
 }
 
 
+#: Request header with the caller's deadline in seconds (it can only shorten ``request_timeout_s``).
+TIMEOUT_HEADER = "x-request-timeout"
+
+
+def request_timeout(request: Request) -> float | None:
+    """The caller's deadline from ``X-Request-Timeout`` (seconds, > 0); 422 when unreadable."""
+    value = request.headers.get(TIMEOUT_HEADER)
+    if value is None:
+        return None
+    try:
+        seconds = float(value)
+    except ValueError:
+        seconds = float("nan")
+    if not (seconds > 0 and math.isfinite(seconds)):
+        raise ServiceError(
+            422, f"x-request-timeout: must be a number of seconds > 0, got {value!r}", field="x-request-timeout"
+        )
+    return seconds
+
+
+async def _until_disconnected(request: Request) -> None:
+    """Returns when the client closes the connection (the body has been read already)."""
+    while True:
+        message = await request.receive()
+        if message["type"] == "http.disconnect":
+            return
+
+
 async def detect_grasps(request: Request, predictor: PredictorDep, settings: SettingsDep) -> Response:
     """Grasps for one cloud; bodies, query options and the answer as in :data:`DESCRIPTION`
-    (the operation's OpenAPI text) and :mod:`orbitgrasp.service.codec`."""
-    call = await codec.call_from_request(
+    (the operation's OpenAPI text) and :mod:`orbitgrasp.service.codec`.
+
+    The body is read under the body budget, checked cheaply, then parsed on a worker
+    thread as the first stage of the admitted request. A client that disconnects
+    abandons its request: the predictor stops it at the next stage.
+    """
+    timeout_s = request_timeout(request)
+    raw = await codec.read_request(
         request,
         max_body_bytes=settings.max_body_bytes,
         body_timeout_s=settings.body_timeout_s,
-        max_points=settings.max_points,
+        budget=request.app.state.body_budget,
     )
-    outcome = await predictor.detect(call)
-    return codec.http_response(call, outcome, predictor.card, request.scope["state"]["request_id"])
+    try:
+        codec.precheck(raw, settings.max_points)
+        work = asyncio.ensure_future(
+            predictor.detect_request(
+                lambda: codec.parse_request(raw, settings.max_points),
+                timeout_s=timeout_s,
+                timeout_source="x-request-timeout",
+            )
+        )
+        gone = asyncio.ensure_future(_until_disconnected(request))
+        try:
+            await asyncio.wait({work, gone}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            gone.cancel()
+            if not work.done():  # the client went away (or this handler was cancelled)
+                work.cancel()
+                predictor.metrics.rejected.labels("client_gone").inc()
+        if not work.done() or work.cancelled():
+            raise ServiceError(499, "the client closed the connection before the answer")
+        outcome = work.result()
+    finally:
+        raw.release()
+    return codec.http_response(outcome, predictor.card, request.scope["state"]["request_id"])
 
 
 for _path, _operation in (("/v1/grasps", "detect_grasps"), ("/grasps", "detect_grasps_unversioned")):

@@ -19,10 +19,18 @@ def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
-@router.get("/readyz", summary="The model is loaded and warm", responses={503: {"description": "not ready"}})
+@router.get(
+    "/readyz",
+    summary="The model is loaded and warm, and the predictor can serve",
+    responses={503: {"description": "not ready: loading, shutting down, or the predictor has stopped or stalled"}},
+)
 def readyz(request: Request) -> Any:
     if not getattr(request.app.state, "ready", False):
         return JSONResponse({"status": "loading"}, status_code=503, headers={"Retry-After": "5"})
+    problems = request.app.state.predictor.problems()
+    if problems:
+        return JSONResponse({"status": "unavailable", "problems": problems}, status_code=503,
+                            headers={"Retry-After": "5"})
     return {"status": "ready"}
 
 
