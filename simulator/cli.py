@@ -136,13 +136,17 @@ def datagen_parser() -> argparse.ArgumentParser:
     _scene_arguments(p, "train")
     p.add_argument("--scenes", type=int, required=True, help="number of scenes")
     p.add_argument("--out", type=Path, required=True, help="dataset folder (shards, manifest.json)")
-    p.add_argument("--scenes-per-shard", type=int, default=4)
+    p.add_argument("--scenes-per-shard", type=int, default=None,
+                   help="scenes per shard file (default: the folder's job's when resuming, else 1; "
+                   "a killed job loses the shards in progress)")
     p.add_argument("--points-per-object", type=int, default=20)
     p.add_argument("--orientations", type=int, default=36)
     p.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     p.add_argument("--ray", default=None, metavar="ADDRESS",
                    help="run the shards as Ray tasks on this cluster ('auto', 'ray://host:10001', or 'local')")
     p.add_argument("--max-shards", type=int, default=None, help="stop after this many new shards")
+    p.add_argument("--skip-failed", action="store_true",
+                   help="leave the shards that failed in an earlier run recorded as failed (default: retry them)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -150,8 +154,11 @@ def datagen_parser() -> argparse.ArgumentParser:
 def datagen_main(argv: Sequence[str] | None = None) -> int:
     args = datagen_parser().parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from .datagen import DatagenConfig, run_datagen
+    from .datagen import DatagenConfig, recorded_config, run_datagen
 
+    if args.scenes_per_shard is None:  # a rerun in a folder of an older job goes on with its layout
+        previous = recorded_config(args.out) or {}
+        args.scenes_per_shard = int(previous.get("scenes_per_shard", DatagenConfig.scenes_per_shard))
     config = DatagenConfig(
         scene=args.scene,
         view=args.view,
@@ -165,22 +172,31 @@ def datagen_main(argv: Sequence[str] | None = None) -> int:
     )
     # SIGTERM (kill, a scheduler's stop) unwinds like Ctrl-C: the workers are stopped and
     # the manifest lists the finished shards; a rerun of the command goes on from there.
-    signal.signal(signal.SIGTERM, _raise_interrupt)
+    previous_handler = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         m = run_datagen(config, args.out, workers=args.workers, ray_address=args.ray,
-                        progress=not args.no_progress, max_shards=args.max_shards)
+                        progress=not args.no_progress, max_shards=args.max_shards,
+                        retry_failed=not args.skip_failed)
     except KeyboardInterrupt:
         print(f"interrupted: finished shards are kept in {args.out}; rerun the command to go on", file=sys.stderr)
         return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous_handler)
     for setting, v in m["settings"].items():
         print(
-            f"{setting}: {v['scenes']} scenes, {v['labels']} labels, positive rate {v['positive_rate']:.3f}, "
-            f"{v['executed_trials']} trials executed"
+            f"{setting}: {v['scenes']} scenes ({v['skipped_scenes']} skipped: no labels), {v['labels']} labels, "
+            f"positive rate {v['positive_rate']:.3f}, {v['executed_trials']} trials executed"
         )
     print(
         f"shards {m['shards']['done']}/{m['shards']['total']}; {m['labels_per_core_hour']:.0f} labels per core-hour; "
         f"worker peak RSS {m['max_worker_rss_mb']:.0f} MB; wrote {args.out / 'manifest.json'}"
     )
+    if m["failed"]:
+        for f in m["failed"]:
+            print(f"failed: {f['file']} (scenes {f['scenes']}): {f['error']}", file=sys.stderr)
+        print(f"{len(m['failed'])} shards failed (tracebacks in the manifest's 'failed' and in the .failed.json "
+              "files); rerun the command to retry them", file=sys.stderr)
+        return 1
     return 0
 
 

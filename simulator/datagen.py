@@ -12,8 +12,16 @@ only when the fingers lifted the object the contact point lies on.
 
 Scenes are numbered globally; scene ``i`` draws everything from generators seeded with
 ``(seed, i)``, so a shard's content does not depend on workers, order or restarts. Shard
-``k`` holds scenes ``[k * scenes_per_shard, (k + 1) * scenes_per_shard)`` and is written
-atomically; a rerun skips shards that exist. The local runner uses all cores by default;
+``k`` holds scenes ``[k * scenes_per_shard, (k + 1) * scenes_per_shard)`` (one scene by
+default, so a killed job loses at most the scenes in progress) and is written atomically.
+
+Long jobs. A shard that raises does not end the job: its traceback goes to
+``shard-KKKKK.failed.json`` and the manifest's ``failed`` list, and the other shards go
+on. A rerun skips the shards that exist and retries the failed ones (``retry_failed``;
+a failure of the scene content itself recurs, one of the machine -- memory, a missing
+file -- may not). A scene that gives no labels (its cloud did not survive preprocessing,
+or no object had enough visible points) is kept in its shard with the reason under
+``"skipped"`` and counted in the manifest. The local runner uses all cores by default;
 given a Ray address the same shard tasks run on a Ray cluster.
 """
 
@@ -26,8 +34,9 @@ import multiprocessing as mp
 import os
 import resource
 import time
+import traceback
 from collections.abc import Iterable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +44,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from orbitgrasp.model.cloud import PreprocessConfig, preprocess
+from orbitgrasp.model.cloud import PreprocessConfig, farthest_point_sampling, preprocess
 from orbitgrasp.model.data import REASONS, GraspRecords, Shard, read_shard, shard_name, write_shard
 from orbitgrasp.model.errors import OrbitGraspError
 from orbitgrasp.model.grasp import PANDA
@@ -48,7 +57,17 @@ from .hand import Hand, resolve_hand_urdf
 from .objects import resolve
 from .scene import TABLE_HEIGHT, Scene
 
-__all__ = ["DatagenConfig", "ShardStats", "generate_shard", "label_grasps", "label_scene", "run_datagen"]
+__all__ = [
+    "DatagenConfig",
+    "ShardFailure",
+    "ShardStats",
+    "failure_name",
+    "generate_shard",
+    "label_grasps",
+    "label_scene",
+    "recorded_config",
+    "run_datagen",
+]
 
 log = logging.getLogger(__name__)
 
@@ -71,7 +90,7 @@ class DatagenConfig:
     seed: int = 0
     objects: str | None = None  # VGN-layout root (its <scene>/train split); None: built-in set
     hand: str | None = None  # hand URDF; None: <objects>/panda/hand.urdf if present, else built in
-    scenes_per_shard: int = 4
+    scenes_per_shard: int = 1
     mean_objects: float = 4.0  # objects per scene ~ Poisson(mean) + 1
     max_objects: int = 10
     points_per_object: int = 20
@@ -114,6 +133,32 @@ class ShardStats:
     cpu_s: float
     wall_s: float
     max_rss_mb: float = 0.0
+    # scenes that gave no labels: {"id", "reason", "detail"} each
+    skipped: list[dict[str, Any]] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class ShardFailure:
+    """A shard whose generation raised: its scenes, the error and the traceback (text)."""
+
+    index: int
+    scenes: list[int]
+    error: str
+    traceback: str
+
+    @classmethod
+    def of(cls, config: DatagenConfig, index: int, exc: BaseException) -> ShardFailure:
+        return cls(
+            index=index,
+            scenes=list(config.shard_scenes(index)),
+            error=f"{type(exc).__name__}: {exc}",
+            traceback="".join(traceback.format_exception(exc)),
+        )
+
+
+def failure_name(index: int) -> str:
+    """File name of the failure record of shard ``index`` (beside its ``shard_name``)."""
+    return shard_name(index).removesuffix(".npz") + ".failed.json"
 
 
 def _camera_dict(camera: Camera) -> dict[str, Any]:
@@ -175,7 +220,9 @@ def label_scene(
             camera_position=obs.point_camera_positions,
             config=PreprocessConfig.benchmark(std_ratio=config.std_ratio),
         )
-    except OrbitGraspError:
+    except OrbitGraspError as exc:
+        log.warning("scene %d skipped: preprocessing failed: %s", scene_id, exc)
+        entry["skipped"] = {"reason": "preprocess", "detail": f"{type(exc).__name__}: {exc}"}
         return entry, GraspRecords.empty(), 0
     bodies = _object_points(cloud.points, obs.points, obs.bodies)
     high = cloud.points[:, 2] > TABLE_HEIGHT + config.min_point_height
@@ -191,7 +238,8 @@ def label_scene(
         pts = torch.from_numpy(cloud.points[rows]).double()
         k = min(config.points_per_object, rows.size)
         start = int(rng.integers(rows.size))
-        chosen = _fps_from(pts, k, start)
+        # An object with no more points than wanted gives all of them, in index order.
+        chosen = torch.arange(rows.size) if k >= rows.size else farthest_point_sampling(pts, k, start=start)
         contacts = pts[chosen]
         normals = torch.from_numpy(cloud.normals[rows[chosen]]).double()
         normals = normals / normals.norm(dim=1, keepdim=True)
@@ -213,6 +261,11 @@ def label_scene(
             )
         )
     world.remove_state(state)
+    if not parts:
+        entry["skipped"] = {
+            "reason": "no_contacts",
+            "detail": f"no object had {config.min_object_points} visible points above the table",
+        }
     return entry, GraspRecords.concatenate(parts), executed
 
 
@@ -263,21 +316,6 @@ def label_grasps(
     return label, reason, executed
 
 
-def _fps_from(points: torch.Tensor, k: int, start: int) -> torch.Tensor:
-    """``k`` farthest-point-sampled row indices of ``points`` (N, 3), starting at ``start``."""
-    n = points.shape[0]
-    if k >= n:
-        return torch.arange(n)
-    chosen = torch.empty(k, dtype=torch.long)
-    dist = torch.full((n,), float("inf"), dtype=points.dtype)
-    cur = start
-    for i in range(k):
-        chosen[i] = cur
-        dist = torch.minimum(dist, ((points - points[cur]) ** 2).sum(1))
-        cur = int(torch.argmax(dist))
-    return chosen
-
-
 def generate_shard(config: DatagenConfig, index: int) -> tuple[Shard, ShardStats]:
     """Label the scenes of shard ``index`` in a fresh world (EGL unless this process
     already has a live EGL world; the renderer is recorded per scene)."""
@@ -291,20 +329,36 @@ def generate_shard(config: DatagenConfig, index: int) -> tuple[Shard, ShardStats
             entries.append(entry)
             parts.append(records)
             executed += n_exec
-    records = GraspRecords.concatenate(parts)
-    reasons = {name: int((records.reason == i).sum()) for i, name in enumerate(REASONS)}
-    stats = ShardStats(
-        index=index,
-        scenes=len(entries),
-        labels=len(records),
-        positives=int(records.label.sum()),
-        executed=executed,
-        reasons=reasons,
-        cpu_s=time.process_time() - c0,
-        wall_s=time.perf_counter() - t0,
-        max_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-    )
-    return Shard(scenes=entries, records=records), stats
+    # The cost of a shard travels inside it, so the manifest can be rebuilt from the files.
+    entries[0]["_stats"] = {
+        "executed": executed,
+        "cpu_s": time.process_time() - c0,
+        "wall_s": time.perf_counter() - t0,
+        "max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+    }
+    shard = Shard(scenes=entries, records=GraspRecords.concatenate(parts))
+    return shard, _stats_of(shard, index)
+
+
+def _attempt(config: DatagenConfig, index: int) -> tuple[Shard, ShardStats] | ShardFailure:
+    """:func:`generate_shard`, an exception returned as a :class:`ShardFailure` (so that a
+    pool or a Ray job goes on with the other shards)."""
+    try:
+        return generate_shard(config, index)
+    except Exception as exc:  # any error of one shard is recorded, not fatal
+        return ShardFailure.of(config, index, exc)
+
+
+def _skipped_scenes(shard: Shard) -> list[dict[str, Any]]:
+    """The scenes of ``shard`` that gave no labels, with the recorded reason."""
+    out = []
+    labelled = set(np.unique(shard.records.scene).tolist())
+    for local, entry in enumerate(shard.scenes):
+        if "skipped" in entry:
+            out.append({"id": entry["id"], **entry["skipped"]})
+        elif local not in labelled:  # a shard written before skips were recorded
+            out.append({"id": entry["id"], "reason": "no_labels", "detail": "no reason recorded"})
+    return out
 
 
 def _stats_of(shard: Shard, index: int) -> ShardStats:
@@ -321,6 +375,7 @@ def _stats_of(shard: Shard, index: int) -> ShardStats:
         cpu_s=float(meta.get("cpu_s", 0.0)),
         wall_s=float(meta.get("wall_s", 0.0)),
         max_rss_mb=float(meta.get("max_rss_mb", 0.0)),
+        skipped=_skipped_scenes(shard),
     )
 
 
@@ -335,33 +390,46 @@ def _finished(out: Path, index: int) -> Shard | None:
         return None
 
 
-def _store(out: Path, shard: Shard, stats: ShardStats) -> None:
-    # The cost of a shard travels inside it, so the manifest can be rebuilt from the files.
-    if shard.scenes:
-        shard.scenes[0]["_stats"] = {
-            "executed": stats.executed,
-            "cpu_s": stats.cpu_s,
-            "wall_s": stats.wall_s,
-            "max_rss_mb": stats.max_rss_mb,
-        }
-    write_shard(out / shard_name(stats.index), shard)
+def _write_json(path: Path, value: Any) -> None:
+    """``value`` as indented JSON at ``path``, atomically (temporary file, fsync, rename)."""
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w") as f:
+        f.write(json.dumps(value, indent=2) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
 
 
-def _local_tasks(config: DatagenConfig, pending: list[int], workers: int) -> Iterator[tuple[Shard, ShardStats]]:
+def _recorded_failures(out: Path) -> dict[int, ShardFailure]:
+    failures = {}
+    for path in sorted(out.glob("shard-*.failed.json")):
+        try:
+            failure = ShardFailure(**json.loads(path.read_text()))
+        except (OSError, ValueError, TypeError) as exc:
+            log.warning("ignoring unreadable %s: %s", path, exc)
+            continue
+        failures[failure.index] = failure
+    return failures
+
+
+_Result = tuple[Shard, ShardStats] | ShardFailure
+
+
+def _local_tasks(config: DatagenConfig, pending: list[int], workers: int) -> Iterator[_Result]:
     if workers <= 1:
         for i in pending:
-            yield generate_shard(config, i)
+            yield _attempt(config, i)
         return
     ctx = mp.get_context("spawn")
     with ctx.Pool(workers, maxtasksperchild=50) as pool:
-        yield from pool.imap_unordered(_generate_star, [(config, i) for i in pending])
+        yield from pool.imap_unordered(_attempt_star, [(config, i) for i in pending])
 
 
-def _generate_star(args: tuple[DatagenConfig, int]) -> tuple[Shard, ShardStats]:
-    return generate_shard(*args)
+def _attempt_star(args: tuple[DatagenConfig, int]) -> _Result:
+    return _attempt(*args)
 
 
-def _ray_tasks(config: DatagenConfig, pending: list[int], address: str) -> Iterator[tuple[Shard, ShardStats]]:
+def _ray_tasks(config: DatagenConfig, pending: list[int], address: str) -> Iterator[_Result]:
     try:
         import ray
     except ImportError as exc:  # pragma: no cover - depends on the extra
@@ -371,14 +439,25 @@ def _ray_tasks(config: DatagenConfig, pending: list[int], address: str) -> Itera
         ray.init(address=None if address == "local" else address, include_dashboard=False, log_to_driver=False)
         started = True
     try:
-        task = ray.remote(num_cpus=1)(generate_shard)
-        refs = [task.remote(config, i) for i in pending]
+        task = ray.remote(num_cpus=1)(_attempt)
+        refs = {task.remote(config, i): i for i in pending}
         while refs:
-            done, refs = ray.wait(refs, num_returns=1)
-            yield ray.get(done[0])
+            (ref,), _ = ray.wait(list(refs), num_returns=1)
+            index = refs.pop(ref)
+            try:
+                result = ray.get(ref)
+            except ray.exceptions.RayError as exc:  # the task's worker died
+                result = ShardFailure.of(config, index, exc)
+            yield result
     finally:
         if started:
             ray.shutdown()
+
+
+def recorded_config(out: Path) -> dict[str, Any] | None:
+    """The settings of the job that ``out`` holds (its ``config.json``), or ``None``."""
+    path = Path(out) / "config.json"
+    return json.loads(path.read_text()) if path.exists() else None
 
 
 def run_datagen(
@@ -389,36 +468,44 @@ def run_datagen(
     ray_address: str | None = None,
     progress: bool = True,
     max_shards: int | None = None,
+    retry_failed: bool = True,
 ) -> dict[str, Any]:
     """Generate every missing shard of ``config`` under ``out``; write and return the manifest.
+
+    A shard that raises is recorded (``shard-KKKKK.failed.json``, the manifest's
+    ``failed``) and the others go on; the caller sees the count in
+    ``manifest["shards"]["failed"]``.
 
     Args:
         workers: local processes (default: all cores); ignored with ``ray_address``.
         ray_address: a Ray cluster address (``"auto"``, ``"ray://host:10001"``) or
             ``"local"`` for a local Ray instance; shards become Ray tasks.
         max_shards: stop after this many new shards (for time-boxed runs; rerun to go on).
+        retry_failed: generate the shards that failed in an earlier run again (default);
+            ``False`` leaves them recorded as failed.
     """
     out.mkdir(parents=True, exist_ok=True)
-    config_path = out / "config.json"
-    if config_path.exists():
-        previous = json.loads(config_path.read_text())
-        if previous != config.to_dict():
-            raise ValueError(f"{out} holds a different job ({config_path}); use another folder")
-    else:
-        config_path.write_text(json.dumps(config.to_dict(), indent=2) + "\n")
+    previous = recorded_config(out)
+    if previous is None:
+        _write_json(out / "config.json", config.to_dict())
+    elif previous != config.to_dict():
+        raise ValueError(f"{out} holds a different job ({out / 'config.json'}); use another folder")
 
     stats: dict[int, ShardStats] = {}
+    failures = _recorded_failures(out)
     pending = []
     for i in range(config.num_shards):
         shard = _finished(out, i)
-        if shard is None:
-            pending.append(i)
-        else:
+        if shard is not None:
             stats[i] = _stats_of(shard, i)
+            if failures.pop(i, None) is not None:  # generated after its failure was recorded
+                (out / failure_name(i)).unlink(missing_ok=True)
+        elif retry_failed or i not in failures:
+            pending.append(i)
     if max_shards is not None:
         pending = pending[:max_shards]
     workers = workers or os.cpu_count() or 1
-    tasks: Iterable[tuple[Shard, ShardStats]]
+    tasks: Iterable[_Result]
     tasks = _ray_tasks(config, pending, ray_address) if ray_address else _local_tasks(config, pending, workers)
 
     bar = None
@@ -427,13 +514,21 @@ def run_datagen(
 
         bar = tqdm(total=config.num_shards, initial=len(stats), desc=f"datagen {config.scene}/{config.view}", unit="shard")
     try:
-        for shard, st in tasks:
-            _store(out, shard, st)
-            stats[st.index] = st
+        for result in tasks:
+            if isinstance(result, ShardFailure):
+                log.error("shard %d (scenes %s) failed: %s", result.index, result.scenes, result.error)
+                _write_json(out / failure_name(result.index), asdict(result))
+                failures[result.index] = result
+            else:
+                shard, st = result
+                write_shard(out / shard_name(st.index), shard)
+                stats[st.index] = st
+                if failures.pop(st.index, None) is not None:
+                    (out / failure_name(st.index)).unlink(missing_ok=True)
             if bar is not None:
                 labels = sum(s.labels for s in stats.values())
                 pos = sum(s.positives for s in stats.values())
-                bar.set_postfix(labels=labels, positive=f"{pos / max(1, labels):.3f}")
+                bar.set_postfix(labels=labels, positive=f"{pos / max(1, labels):.3f}", failed=len(failures))
                 bar.update(1)
     finally:
         # Also when interrupted (SIGINT, or SIGTERM through the CLI): closing the task
@@ -443,14 +538,15 @@ def run_datagen(
             close()
         if bar is not None:
             bar.close()
-        manifest = _manifest(config, stats)
-        tmp = out / "manifest.json.tmp"
-        tmp.write_text(json.dumps(manifest, indent=2) + "\n")
-        os.replace(tmp, out / "manifest.json")
+        manifest = _manifest(config, stats, failures)
+        _write_json(out / "manifest.json", manifest)
     return manifest
 
 
-def _manifest(config: DatagenConfig, stats: dict[int, ShardStats]) -> dict[str, Any]:
+def _manifest(config: DatagenConfig, stats: dict[int, ShardStats], failures: dict[int, ShardFailure]) -> dict[str, Any]:
+    """The job's summary. ``scenes`` counts the scenes of finished shards, of which
+    ``skipped_scenes`` gave no labels (listed with the reason under ``skipped``); ``failed``
+    lists the shards that raised, with their tracebacks."""
     done = [stats[i] for i in sorted(stats)]
     labels = sum(s.labels for s in done)
     positives = sum(s.positives for s in done)
@@ -459,13 +555,24 @@ def _manifest(config: DatagenConfig, stats: dict[int, ShardStats]) -> dict[str, 
     for s in done:
         for k, v in s.reasons.items():
             reasons[k] = reasons.get(k, 0) + v
+    skipped = [scene for s in done for scene in s.skipped]
+    skip_reasons: dict[str, int] = {}
+    for scene in skipped:
+        skip_reasons[scene["reason"]] = skip_reasons.get(scene["reason"], 0) + 1
     setting = f"{config.scene}/{config.view}"
     return {
         "config": config.to_dict(),
-        "shards": {"done": len(done), "total": config.num_shards, "files": [shard_name(s.index) for s in done]},
+        "shards": {
+            "done": len(done),
+            "failed": len(failures),
+            "total": config.num_shards,
+            "files": [shard_name(s.index) for s in done],
+        },
         "settings": {
             setting: {
                 "scenes": sum(s.scenes for s in done),
+                "skipped_scenes": len(skipped),
+                "skip_reasons": skip_reasons,
                 "labels": labels,
                 "positives": positives,
                 "positive_rate": positives / labels if labels else 0.0,
@@ -473,6 +580,8 @@ def _manifest(config: DatagenConfig, stats: dict[int, ShardStats]) -> dict[str, 
                 "reasons": reasons,
             }
         },
+        "skipped": skipped,
+        "failed": [{"file": failure_name(i), **asdict(failures[i])} for i in sorted(failures)],
         "cpu_hours": cpu / 3600.0,
         "labels_per_core_hour": labels / (cpu / 3600.0) if cpu > 0 else 0.0,
         "max_worker_rss_mb": max((s.max_rss_mb for s in done), default=0.0),

@@ -1,9 +1,11 @@
-"""Training-data generation: shards, resume after a kill, reproducibility, labels, Ray."""
+"""Training-data generation: shards, resume after a kill, failed and skipped scenes,
+reproducibility, labels, Ray."""
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -15,10 +17,16 @@ import numpy as np
 import pytest
 import torch
 
+from orbitgrasp.model.cloud import farthest_point_sampling
 from orbitgrasp.model.data import REASONS, GraspRecords, Shard, read_shard, shard_name, write_shard
+from orbitgrasp.model.errors import InvalidInputError, NotEnoughPointsError
+from orbitgrasp.simulator import datagen
 from orbitgrasp.simulator.bullet import World, pose
-from orbitgrasp.simulator.datagen import DatagenConfig, label_grasps, run_datagen
+from orbitgrasp.simulator.cli import datagen_main
+from orbitgrasp.simulator.datagen import DatagenConfig, failure_name, label_grasps, run_datagen
 from orbitgrasp.simulator.hand import Hand
+
+REPO = Path(__file__).resolve().parents[1]
 
 # Small but real: built-in objects, few contacts and orientations per object.
 SMALL = DatagenConfig(scene="packed", scenes=3, scenes_per_shard=1, points_per_object=3, orientations=6, seed=7)
@@ -72,8 +80,9 @@ def test_one_scene_job_gives_a_valid_shard_and_manifest(tmp_path: Path) -> None:
 
 def test_killed_job_resumes_without_duplicates_or_loss(tmp_path: Path) -> None:
     killed, unbroken = tmp_path / "killed", tmp_path / "unbroken"
+    # Default sharding (one scene per shard): the kill loses only the scene in progress.
     cmd = [str(Path(sys.executable).parent / "orbitgrasp"), "datagen", "--scene", "packed", "--scenes", "3",
-           "--scenes-per-shard", "1", "--points-per-object", "3", "--orientations", "6", "--seed", "7",
+           "--points-per-object", "3", "--orientations", "6", "--seed", "7",
            "--workers", "1", "--no-progress", "--out"]
     proc = subprocess.Popen([*cmd, str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
@@ -87,6 +96,7 @@ def test_killed_job_resumes_without_duplicates_or_loss(tmp_path: Path) -> None:
     finally:
         proc.wait()
     assert not (killed / shard_name(2)).exists()
+    assert json.loads((killed / "config.json").read_text())["scenes_per_shard"] == 1
     run_datagen(SMALL, killed, workers=1, progress=False)
     run_datagen(SMALL, unbroken, workers=1, progress=False)
     a, b = _arrays(killed), _arrays(unbroken)
@@ -229,3 +239,127 @@ def test_sigterm_stops_the_workers_and_keeps_a_manifest(tmp_path: Path) -> None:
     done = sorted(p.name for p in out.glob("shard-*.npz"))
     assert manifest["shards"]["files"] == done and manifest["shards"]["total"] == 6
     assert 1 <= len(done) < 6
+
+
+def test_default_sharding_is_one_scene_and_an_older_job_keeps_its_own(tmp_path: Path) -> None:
+    assert DatagenConfig().scenes_per_shard == 1
+    common = ["--max-shards", "0", "--no-progress", "--workers", "1"]  # set up and summarise, generate nothing
+    assert datagen_main(["--scene", "packed", "--scenes", "3", "--out", str(tmp_path / "new"), *common]) == 0
+    assert json.loads((tmp_path / "new" / "config.json").read_text())["scenes_per_shard"] == 1
+    assert json.loads((tmp_path / "new" / "manifest.json").read_text())["shards"]["total"] == 3
+    # A committed, part-finished job (4 scenes per shard): the README's rerun command
+    # (no --scenes-per-shard) goes on with its layout, and its files give its counts.
+    committed = REPO / "datasets" / "v2" / "pile-single"
+    old = tmp_path / "old"
+    old.mkdir()
+    for p in [committed / "config.json", *committed.glob("shard-*.npz")]:
+        shutil.copyfile(p, old / p.name)
+    argv = ["--scene", "pile", "--view", "single", "--scenes", "40", "--objects", "../shared/objects",
+            "--seed", "1", "--out", str(old), *common]
+    assert datagen_main(argv) == 0
+    want = json.loads((committed / "manifest.json").read_text())
+    got = json.loads((old / "manifest.json").read_text())
+    assert got["config"] == want["config"] and got["shards"]["files"] == want["shards"]["files"]
+    assert (got["shards"]["done"], got["shards"]["total"], got["shards"]["failed"]) == (6, 10, 0)
+    w, g = want["settings"]["pile/single"], got["settings"]["pile/single"]
+    for key in ("scenes", "labels", "positives", "executed_trials", "reasons"):
+        assert g[key] == w[key], key
+    assert g["skipped_scenes"] == 0 and got["skipped"] == [] and got["failed"] == []
+
+
+def test_a_failing_shard_is_recorded_and_the_others_finish(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    real = datagen.label_scene
+
+    def broken_scene_1(world, config, scene_id, **kwargs):
+        if scene_id == 1:
+            raise RuntimeError("scene 1 cannot be built")
+        return real(world, config, scene_id, **kwargs)
+
+    monkeypatch.setattr(datagen, "label_scene", broken_scene_1)
+    argv = ["--scene", "packed", "--scenes", "3", "--points-per-object", "3", "--orientations", "6",
+            "--seed", "7", "--workers", "1", "--no-progress", "--out", str(tmp_path)]
+    assert datagen_main(argv) == 1  # the job went on to the end and says that a shard failed
+    err = capsys.readouterr().err
+    assert "1 shards failed" in err and failure_name(1) in err and "scene 1 cannot be built" in err
+    assert sorted(p.name for p in tmp_path.glob("shard-*.npz")) == [shard_name(0), shard_name(2)]
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert (m["shards"]["done"], m["shards"]["failed"], m["shards"]["total"]) == (2, 1, 3)
+    (failure,) = m["failed"]
+    assert failure["index"] == 1 and failure["scenes"] == [1] and failure["file"] == failure_name(1)
+    assert failure["error"] == "RuntimeError: scene 1 cannot be built"
+    assert "Traceback" in failure["traceback"] and "broken_scene_1" in failure["traceback"]
+    recorded = json.loads((tmp_path / failure_name(1)).read_text())
+    assert recorded["traceback"] == failure["traceback"]
+    assert m["settings"]["packed/single"]["scenes"] == 2
+
+    # Told not to retry, a rerun leaves the failure as it is; by default it retries it.
+    before = (tmp_path / failure_name(1)).stat().st_mtime_ns
+    m = run_datagen(replace(SMALL, scenes=3), tmp_path, workers=1, progress=False, retry_failed=False)
+    assert m["shards"]["failed"] == 1 and (tmp_path / failure_name(1)).stat().st_mtime_ns == before
+    monkeypatch.undo()
+    m = run_datagen(replace(SMALL, scenes=3), tmp_path, workers=1, progress=False)
+    assert (m["shards"]["done"], m["shards"]["failed"], m["failed"]) == (3, 0, [])
+    assert not (tmp_path / failure_name(1)).exists()
+    assert [e["id"] for i in range(3) for e in read_shard(tmp_path / shard_name(i)).scenes] == [0, 1, 2]
+
+
+def test_failures_in_worker_processes_are_recorded(tmp_path: Path) -> None:
+    missing = tmp_path / "no-such-objects"
+    config = replace(SMALL, scenes=2, objects=str(missing))
+    m = run_datagen(config, tmp_path / "job", workers=2, progress=False)
+    assert (m["shards"]["done"], m["shards"]["failed"]) == (0, 2)
+    assert [f["index"] for f in m["failed"]] == [0, 1]
+    assert all(str(missing) in f["error"] and "Traceback" in f["traceback"] for f in m["failed"])
+    assert sorted(p.name for p in (tmp_path / "job").glob("*.failed.json")) == [failure_name(0), failure_name(1)]
+
+
+def test_a_scene_that_gives_no_labels_is_counted_as_skipped(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    def nothing_left(*args, **kwargs):
+        raise NotEnoughPointsError("2 points after the outlier filter", field="points", needed=16, got=2)
+
+    monkeypatch.setattr(datagen, "preprocess", nothing_left)
+    m = run_datagen(replace(SMALL, scenes=1), tmp_path, workers=1, progress=False)
+    setting = m["settings"]["packed/single"]
+    assert setting["scenes"] == 1 and setting["labels"] == 0
+    assert setting["skipped_scenes"] == 1 and setting["skip_reasons"] == {"preprocess": 1}
+    assert m["skipped"] == [{"id": 0, "reason": "preprocess",
+                             "detail": "NotEnoughPointsError: 2 points after the outlier filter"}]
+    shard = read_shard(tmp_path / shard_name(0))
+    assert shard.scenes[0]["skipped"]["reason"] == "preprocess" and len(shard.records) == 0
+    assert m["shards"]["failed"] == 0
+
+
+def _fps_reference(points: torch.Tensor, k: int, start: int) -> torch.Tensor:
+    """Farthest point sampling written out: each next point is the farthest from those chosen."""
+    chosen = [start]
+    dist = ((points - points[start]) ** 2).sum(1)
+    for _ in range(k - 1):
+        chosen.append(int(torch.argmax(dist)))
+        dist = torch.minimum(dist, ((points - points[chosen[-1]]) ** 2).sum(1))
+    return torch.tensor(chosen)
+
+
+def test_library_fps_from_a_start_matches_a_brute_force_reference() -> None:
+    """Datagen's contact sampling: the library FPS from a drawn start index, on float32
+    clouds as datagen has them (in float64), also on a grid full of distance ties."""
+    for trial in range(60):
+        rng = np.random.default_rng(trial)
+        n = int(rng.integers(21, 300))
+        pts = (rng.normal(size=(n, 3)) * 0.02 + (0.15, 0.15, 0.08)).astype(np.float32)
+        if trial % 3 == 0:
+            pts = (np.round(pts / 0.003) * 0.003).astype(np.float32)
+        p = torch.from_numpy(pts).double()
+        start = int(rng.integers(n))
+        assert torch.equal(farthest_point_sampling(p, 20, start=start), _fps_reference(p, 20, start)), trial
+    # Per segment: local start indices, results as global indices.
+    a, b = p[:40], p[40:]
+    got = farthest_point_sampling(p, 5, batch=(torch.arange(len(p)) >= 40).long(), start=torch.tensor([3, 7]))
+    assert torch.equal(got, torch.cat([_fps_reference(a, 5, 3), 40 + _fps_reference(b, 5, 7)]))
+    # Without a start: the point farthest from the centroid, as before.
+    far = int(((p - p.mean(0)) ** 2).sum(1).argmax())
+    assert torch.equal(farthest_point_sampling(p, 8), farthest_point_sampling(p, 8, start=far))
+    for bad in (-1, len(p), torch.tensor([0, 1])):
+        with pytest.raises(InvalidInputError, match="start"):
+            farthest_point_sampling(p, 3, start=bad)

@@ -8,14 +8,6 @@ and run on any device. Ragged batches are sorted segment-id vectors (see
 :func:`segment_offsets`). Bad input raises the typed errors of :mod:`orbitgrasp.model.errors`.
 """
 
-from ._search import (
-    BLOCK_ENTRIES,
-    farthest_point_sampling,
-    knn,
-    offsets_to_batch,
-    radius_neighbors,
-    segment_offsets,
-)
 from ._neighbourhoods import (
     NeighbourhoodConfig,
     Neighbourhoods,
@@ -38,6 +30,14 @@ from ._preprocess import (
     radius_outlier_mask,
     statistical_outlier_mask,
     voxel_downsample,
+)
+from ._search import (
+    BLOCK_ENTRIES,
+    farthest_point_sampling,
+    knn,
+    offsets_to_batch,
+    radius_neighbors,
+    segment_offsets,
 )
 from ._validate import MIN_NORMAL_LENGTH, validate_normals, validate_points
 

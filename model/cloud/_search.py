@@ -194,14 +194,15 @@ def farthest_point_sampling(
     *,
     ratio: float | None = None,
     batch: Tensor | None = None,
+    start: int | Tensor | None = None,
 ) -> Tensor:
     """Farthest point sampling, per segment, in torch (no loop over points).
 
     In each segment the first sample is the point farthest from the segment's
-    centroid; each further sample is the point farthest from those chosen so far.
-    The chosen set (and its order) is therefore invariant to permutation, rotation and
-    translation of the input, up to exact distance ties, which are broken by the
-    lowest index (so generically).
+    centroid (or the given ``start``); each further sample is the point farthest from
+    those chosen so far. With the centroid start the chosen set (and its order) is
+    invariant to permutation, rotation and translation of the input, up to exact
+    distance ties, which are broken by the lowest index (so generically).
 
     Args:
         points: ``(N, 3)`` floating coordinates (any frame, any device).
@@ -209,13 +210,17 @@ def farthest_point_sampling(
         ratio: alternatively, ``ceil(ratio * n_s)`` samples for a segment of ``n_s``
             points, ``0 < ratio <= 1`` (empty segments give none). Exactly one of the two.
         batch: ``(N,)`` sorted int64 segment ids, or ``None`` for one segment.
+        start: the first sample of each segment as an index local to the segment: an
+            ``int`` for every segment, or ``(S,)`` int64; ``None`` (default): the point
+            farthest from the segment's centroid.
 
     Returns:
         ``(M,)`` int64 indices into ``points``: segment 0's samples first, each segment's
         in selection order.
 
     Raises:
-        InvalidInputError: bad shapes, both or neither of ``num_samples`` / ``ratio``.
+        InvalidInputError: bad shapes, both or neither of ``num_samples`` / ``ratio``, a
+            ``start`` outside its segment.
         NotEnoughPointsError: a segment has fewer than ``num_samples`` points.
 
     Cost: one iteration per sample over a padded ``(S, max n_s)`` distance array.
@@ -262,7 +267,7 @@ def farthest_point_sampling(
     # Start: farthest from the centroid (pts is centred, so the largest norm).
     # ``max(dim)`` returns the first maximal index (and is faster than argmax on CPU).
     min_d = torch.where(valid, (pts * pts).sum(-1), neg)
-    cur = min_d.max(dim=1).indices
+    cur = min_d.max(dim=1).indices if start is None else _check_start(start, counts)
     chosen = torch.empty(n_seg, m_max, dtype=torch.long, device=points.device)
     chosen[:, 0] = cur
     min_d.masked_fill_(valid, math.inf)
@@ -284,6 +289,22 @@ def farthest_point_sampling(
         chosen[:, i] = cur
     keep = torch.arange(m_max, device=points.device)[None, :] < samples[:, None]
     return (chosen + offsets[:-1, None])[keep]
+
+
+def _check_start(start: int | Tensor, counts: Tensor) -> Tensor:
+    """``start`` as ``(S,)`` int64 local indices, each inside its segment."""
+    s = torch.as_tensor(start, dtype=torch.long, device=counts.device)
+    if s.ndim == 0:
+        s = s.expand(counts.numel())
+    if s.shape != counts.shape:
+        raise InvalidInputError(
+            f"start must be an int or have shape ({counts.numel()},), got {tuple(s.shape)}", field="start"
+        )
+    if bool(((s < 0) | (s >= counts)).any()):
+        raise InvalidInputError(
+            f"start must index a point of its segment (0 <= start < n_s), got {s.tolist()[:10]}", field="start"
+        )
+    return s.contiguous()
 
 
 # --------------------------------------------------------------------------- kNN
