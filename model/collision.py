@@ -24,6 +24,10 @@ pose clear; the palm, 20 cm wide, or a pre-grasp below a slightly upward approac
 still reach into the table). Only
 observed points are obstacles: a finger entering an object through a face no camera saw
 is not detected.
+
+:func:`collision_filter` is the stage every planner that filters by collision runs (the
+detector's :func:`~orbitgrasp.model.detection.cloud_collision_filter`, the benchmark's
+geometric baseline): the most promising candidates checked against the cloud and the table.
 """
 
 from __future__ import annotations
@@ -37,7 +41,11 @@ from scipy.spatial import cKDTree
 from .errors import InvalidInputError
 from .grasp import PANDA, GripperSpec
 
-__all__ = ["CollisionConfig", "hand_boxes", "hand_collision_counts", "hand_lowest_z"]
+__all__ = ["CollisionConfig", "collision_filter", "hand_boxes", "hand_collision_counts", "hand_lowest_z"]
+
+#: Scores below this are never checked (the floor of ``min_score``: a candidate scoring 0
+#: has no chance).
+_MIN_CHECKED_SCORE = 1e-12
 
 #: Grasps per chunk of the point-in-box test (bounds the temporaries to tens of MB).
 _CHUNK = 128
@@ -197,3 +205,54 @@ def hand_lowest_z(
     centre_z = pos[:, 2:3] + up @ centres.T  # (G, B)
     reach = np.abs(up) @ halves.T  # (G, B): a box's vertical half-extent
     return (centre_z - reach).min(axis=1)
+
+
+def collision_filter(
+    scores: np.ndarray,
+    positions: np.ndarray,
+    rotations: np.ndarray,
+    obstacles: np.ndarray,
+    *,
+    min_score: float,
+    gripper: GripperSpec = PANDA,
+    config: CollisionConfig = CollisionConfig(),
+    table_height: float | None = None,
+    table_filter: bool = True,
+) -> tuple[np.ndarray, int]:
+    """Which candidate grasps keep the hand clear of the observed cloud and of the table.
+
+    The ``config.max_checks`` candidates of highest score at or above ``min_score`` (ties
+    in candidate order) are checked: the hand's boxes, swept along the approach
+    (:func:`hand_boxes`), may hold at most ``config.max_points`` cloud points
+    (:func:`hand_collision_counts`; points within ``table_margin`` above a known table are
+    the table's) and, where ``table_height`` is known and ``table_filter`` is on, their
+    lowest corner must stay at or above the table (:func:`hand_lowest_z`). Every other
+    candidate is dropped unchecked.
+
+    Args:
+        scores: ``(G,)`` how promising each candidate is (a success probability, a
+            quality); candidates already ruled out carry a score below ``min_score``.
+        positions: ``(G, 3)`` TCPs, world frame, metres.
+        rotations: ``(G, 3, 3)`` hand frames (columns ``x, y, z``).
+        obstacles: ``(M, 3)`` observed world points.
+        min_score: candidates scoring less are not checked (at least 1e-12 is asked).
+        gripper, config: the hand and the thresholds.
+        table_height: z of a known table (given or fitted); ``None``: no table.
+        table_filter: check the swept hand against a known table.
+
+    Returns:
+        ``(free, collided)``: ``(G,)`` bool, the checked candidates whose hand is clear,
+        and how many checked candidates collided.
+    """
+    score = np.asarray(scores).reshape(-1)
+    eligible = np.flatnonzero(score >= max(min_score, _MIN_CHECKED_SCORE))
+    checked = eligible[np.argsort(-score[eligible], kind="stable")][: config.max_checks]
+    pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)[checked]
+    rot = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)[checked]
+    counts = hand_collision_counts(pos, rot, obstacles, gripper=gripper, config=config, table_height=table_height)
+    clear = counts <= config.max_points
+    if table_height is not None and table_filter:
+        clear &= hand_lowest_z(pos, rot, gripper=gripper, config=config) >= table_height
+    free = np.zeros(score.shape[0], dtype=bool)
+    free[checked[clear]] = True
+    return free, int((~clear).sum())

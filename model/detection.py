@@ -36,7 +36,7 @@ from .cloud import (
     build_neighbourhoods,
     preprocess,
 )
-from .collision import CollisionConfig, hand_collision_counts, hand_lowest_z
+from .collision import CollisionConfig, collision_filter
 from .errors import InvalidInputError
 from .grasp import PANDA, GripperSpec
 from .orbit import (
@@ -335,36 +335,30 @@ def cloud_collision_filter(
 ) -> tuple[Candidates, int]:
     """Drop candidate orientations whose hand meets the observed cloud or the table.
 
-    The ``config.collision.max_checks`` most probable valid orientations at or above
-    ``config.min_quality`` are checked with
-    :func:`orbitgrasp.model.collision.hand_collision_counts` (points within
-    ``table_margin`` above a known ``table_height`` are the table's) and, where the table
-    is known and ``config.table_filter`` is on, against the table plane with
-    :func:`~orbitgrasp.model.collision.hand_lowest_z` (so a point whose best
-    orientation collides can still offer its next best); every other orientation is
-    dropped, unchecked. Returns the candidates and how many checked ones collided.
+    :func:`orbitgrasp.model.collision.collision_filter` with ``config.collision``, the
+    candidates ranked by success probability: the ``max_checks`` most probable valid
+    orientations at or above ``config.min_quality`` are checked against the cloud and,
+    where the table is known (``table_height``) and ``config.table_filter`` is on,
+    against the table plane (so a point whose best orientation collides can still offer
+    its next best); every other orientation is dropped, unchecked. Returns the candidates
+    and how many checked ones collided.
     """
     collision = config.collision
     if collision is None:
         return cand, 0
     prob = torch.sigmoid(cand.logits).masked_fill(~cand.valid, -1.0)
-    flat = prob.flatten()
-    eligible = torch.nonzero(flat >= max(config.min_quality, 1e-12)).squeeze(-1)
-    eligible = eligible[torch.argsort(flat[eligible], descending=True, stable=True)][: collision.max_checks]
-    a = cand.logits.shape[1]
-    rows, cols = eligible // a, eligible % a
-    positions = cand.positions[rows, cols].double().numpy()
-    rotations = cand.rotations[rows, cols].double().numpy()
-    counts = hand_collision_counts(
-        positions, rotations, obstacles, gripper=config.gripper, config=collision, table_height=table_height
+    free, collided = collision_filter(
+        prob.flatten().numpy(),
+        cand.positions.reshape(-1, 3).double().numpy(),
+        cand.rotations.reshape(-1, 3, 3).double().numpy(),
+        obstacles,
+        min_score=config.min_quality,
+        gripper=config.gripper,
+        config=collision,
+        table_height=table_height,
+        table_filter=config.table_filter,
     )
-    free_np = counts <= collision.max_points
-    if table_height is not None and config.table_filter:
-        free_np &= hand_lowest_z(positions, rotations, gripper=config.gripper, config=collision) >= table_height
-    free = torch.from_numpy(free_np)
-    valid = torch.zeros_like(cand.valid).flatten()
-    valid[eligible[free]] = True
-    return replace(cand, valid=valid.view_as(cand.valid)), int((~free).sum())
+    return replace(cand, valid=torch.from_numpy(free).view_as(cand.valid)), collided
 
 
 def rotation_nms(positions: Tensor, rotations: Tensor, translation: float, rotation_deg: float) -> Tensor:

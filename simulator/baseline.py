@@ -7,11 +7,12 @@ approaches are dropped and finger boxes below the table are backed off. Instead 
 learned quality, each candidate is scored against the observed cloud in its hand frame
 (TCP origin, ``z`` approach, ``y`` closing; :mod:`orbitgrasp.model.grasp`):
 
-- **collision** (hard): no cloud point inside either finger box (``finger_box`` of the
-  :class:`GripperSpec`, pads at ``|y| = max_opening / 2``, far end at the fingertips,
-  ``tip_ahead_of_tcp`` ahead of the TCP) or the palm volume (between the fingers, behind
-  the pads, back to the finger boxes' rear end). Points within ``table_margin`` of the
-  table are the table, which :func:`table_backoff` handles exactly.
+- **collision** (hard): the detector's stage,
+  :func:`orbitgrasp.model.collision.collision_filter`, with the detector's default
+  :class:`CollisionConfig`: the fingers, the gap behind the pads and the 20 cm hand body,
+  swept back along the approach by ``approach_clearance``, hold no cloud point (points
+  within ``table_margin`` of the table are the table's) and stay above the table. As in
+  the detector, only the ``max_checks`` best candidates (by quality) are checked.
 - **support** (hard, then soft): at least ``min_points_between`` points in the closing
   region (between the pads: ``|y| < max_opening / 2``, pad depth along ``z``, finger
   width along ``x``); more points score higher up to ``target_points_between``.
@@ -24,7 +25,8 @@ learned quality, each candidate is scored against the observed cloud in its hand
 - **height** (soft): TCP height above the table, relative to the highest scene point.
 
 The quality is the weighted mean of the soft terms (weights sum to 1), so it lies in
-[0, 1]; candidates failing a hard test are dropped. The best orientation per contact is
+[0, 1]; candidates failing a hard test are dropped (collision last: it checks the best
+candidates first). The best orientation per contact is
 kept, then ranking by quality, :func:`rotation_nms` and ``top_k``. Contacts are drawn
 with a generator seeded by ``seed`` (the same seed and cloud give the same grasps).
 
@@ -45,6 +47,7 @@ import torch
 from scipy.spatial import cKDTree
 
 from orbitgrasp.model.cloud import PreprocessConfig, preprocess
+from orbitgrasp.model.collision import CollisionConfig, collision_filter
 from orbitgrasp.model.detection import Grasps, rotation_nms
 from orbitgrasp.model.grasp import PANDA, GripperSpec
 from orbitgrasp.model.orbit import (
@@ -69,12 +72,11 @@ class BaselineConfig:
         orbit_samples: approach directions per contact (evenly spaced, random phase).
         min_contact_height: contacts lie more than this above the table.
         min_angle_to_up_deg: approaches at most this far from world +z are dropped.
-        table_margin: cloud points below ``table + table_margin`` count as the table
-            (checked analytically by the backoff), not as obstacles.
-        palm_half_width: half-extent along the hand ``x`` of the palm volume (ours; the
-            finger boxes are ``finger_box[0]`` wide).
+        collision: the hand-versus-cloud-and-table check (the detector's default); its
+            ``table_margin`` also says which cloud points are the table (no support,
+            no antipodal partner).
         max_neighbors: at most this many cloud points (the nearest to the TCP) are
-            checked per contact.
+            looked at per contact for support and antipodality.
         min_points_between: fewer points between the pads reject the candidate.
         target_points_between: this many or more give full support score.
         antipodal_min_separation: an opposite point must lie at least this far beyond
@@ -95,8 +97,7 @@ class BaselineConfig:
     orbit_samples: int = 18
     min_contact_height: float = 0.01
     min_angle_to_up_deg: float = 75.0
-    table_margin: float = 0.004
-    palm_half_width: float = 0.02
+    collision: CollisionConfig = field(default_factory=CollisionConfig)
     max_neighbors: int = 1024
     min_points_between: int = 3
     target_points_between: int = 20
@@ -127,14 +128,13 @@ class BaselineConfig:
         if self.top_k is not None and self.top_k < 1:
             raise ValueError(f"top_k must be >= 1, got {self.top_k}")
 
-    def hand_radius(self) -> float:
-        """Radius about the TCP that holds every checked volume (after the largest backoff)."""
+    def pad_radius(self) -> float:
+        """Radius about the TCP that holds the closing region (after the largest backoff)."""
         g = self.gripper
-        fx, fy, fz = g.finger_box
         tip = g.tip_ahead_of_tcp
-        x = max(fx / 2.0, self.palm_half_width)
-        y = g.max_opening / 2.0 + fy
-        z = max(abs(tip), abs(tip - fz))
+        x = g.finger_box[0] / 2.0
+        y = g.max_opening / 2.0
+        z = max(abs(tip), abs(tip - g.finger_depth))
         return math.sqrt(x * x + y * y + z * z) + g.table_backoff_max
 
 
@@ -144,6 +144,7 @@ class _Scores:
     valid: torch.Tensor  # (S, A)
     positions: torch.Tensor  # (S, A, 3) TCPs after backoff
     rotations: torch.Tensor  # (S, A, 3, 3)
+    collisions: int = 0  # checked candidates dropped by the collision stage
 
 
 def score_candidates(
@@ -163,7 +164,7 @@ def score_candidates(
     the obstacle cloud (the table already removed); world frame, metres.
     """
     g = config.gripper
-    fx, fy, fz = g.finger_box
+    fx = g.finger_box[0]
     half_open, tip, depth = g.max_opening / 2.0, g.tip_ahead_of_tcp, g.finger_depth
     p = torch.from_numpy(np.asarray(contacts, dtype=np.float64))
     n = torch.from_numpy(np.asarray(normals, dtype=np.float64))
@@ -177,7 +178,6 @@ def score_candidates(
     valid = upward_approach_mask(approaches, config.min_angle_to_up_deg) & clear
 
     a = rotations.shape[1]
-    collide = torch.zeros(s, a, dtype=torch.bool)
     between = torch.zeros(s, a, dtype=torch.int64)
     antipodal = torch.zeros(s, a, dtype=torch.float32)
     m = cloud_points.shape[0]
@@ -185,7 +185,7 @@ def score_candidates(
     if m and len(pairs):
         k = min(config.max_neighbors, m)
         tree = cKDTree(cloud_points)
-        _, idx = tree.query(tcp0.numpy(), k=k, distance_upper_bound=config.hand_radius())
+        _, idx = tree.query(tcp0.numpy(), k=k, distance_upper_bound=config.pad_radius())
         idx = idx.reshape(s, k)
         present = torch.from_numpy(idx < m)
         idx_t = torch.from_numpy(np.where(idx < m, idx, 0))
@@ -203,15 +203,10 @@ def score_candidates(
             h = torch.einsum("ckj,cji->cki", offsets[si], rot32[si, ai])
             x, y = h[..., 0].abs(), h[..., 1]
             z = h[..., 2] + back32[si, ai][:, None]
-            ay = y.abs()
-            pres = present[si]
-            finger = (x <= fx / 2.0) & (z <= tip) & (z >= tip - fz) & (ay >= half_open) & (ay <= half_open + fy)
-            palm = (x <= config.palm_half_width) & (ay < half_open) & (z >= tip - fz) & (z < tip - depth)
-            pad = (x <= fx / 2.0) & (ay < half_open) & (z >= tip - depth) & (z <= tip) & pres
-            collide[si, ai] = ((finger | palm) & pres).any(-1)
+            pad = (x <= fx / 2.0) & (y.abs() < half_open) & (z >= tip - depth) & (z <= tip) & present[si]
             between[si, ai] = pad.sum(-1)
             antipodal[si, ai] = ((pad & (y < y_far)) * opposite[si]).amax(-1)
-    valid &= ~collide & (between >= config.min_points_between)
+    valid &= between >= config.min_points_between
 
     weights = torch.tensor(
         [config.weight_antipodal, config.weight_top_down, config.weight_height, config.weight_support],
@@ -228,8 +223,20 @@ def score_candidates(
         ],
         dim=-1,
     )
-    quality = (terms @ weights).clamp(0.0, 1.0).masked_fill(~valid, 0.0)
-    return _Scores(quality=quality, valid=valid, positions=positions, rotations=rotations)
+    quality = (terms @ weights).clamp(0.0, 1.0)
+    free, collisions = collision_filter(
+        quality.masked_fill(~valid, -1.0).flatten().numpy(),
+        positions.reshape(-1, 3).numpy(),
+        rotations.reshape(-1, 3, 3).numpy(),
+        cloud_points,
+        min_score=config.min_quality,
+        gripper=g,
+        config=config.collision,
+        table_height=float(table_height),
+    )
+    valid = torch.from_numpy(free).view_as(valid)
+    quality = quality.masked_fill(~valid, 0.0)
+    return _Scores(quality=quality, valid=valid, positions=positions, rotations=rotations, collisions=collisions)
 
 
 class BaselinePlanner:
@@ -269,7 +276,7 @@ class BaselinePlanner:
             return PlanResult(empty_grasps(), {"preprocess": t1 - t0, "total": time.perf_counter() - t0}, info)
         chosen = np.sort(rng.choice(eligible, size=min(cfg.num_contacts, eligible.size), replace=False))
         generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        obstacle = cloud.points[:, 2] > table + cfg.table_margin
+        obstacle = cloud.points[:, 2] > table + cfg.collision.table_margin
         scores = score_candidates(
             cloud.points[chosen],
             cloud.normals[chosen],
@@ -285,6 +292,7 @@ class BaselinePlanner:
         t3 = time.perf_counter()
         info["candidates"] = int(scores.valid.numel())
         info["valid_candidates"] = int(scores.valid.sum())
+        info["collisions"] = scores.collisions
         timing = {"preprocess": t1 - t0, "score": t2 - t1, "select": t3 - t2, "total": t3 - t0}
         return PlanResult(grasps, timing, info)
 

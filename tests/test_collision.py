@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from orbitgrasp.model.collision import (
     CollisionConfig,
+    collision_filter,
     hand_boxes,
     hand_collision_counts,
     hand_lowest_z,
@@ -92,3 +93,26 @@ def test_a_side_grasp_whose_palm_dips_into_the_table_is_dropped() -> None:
         cand, np.zeros((0, 3)), DetectionConfig(table_filter=False), table_height=0.0
     )
     assert dropped == 0 and out.valid.all()
+
+
+def test_the_collision_stage_checks_the_best_candidates_first() -> None:
+    """Six straight-down grasps in a row, one point in the hand of the second: the stage
+    checks the ``max_checks`` best scores at or above ``min_score`` (ties in order) and
+    drops every other candidate unchecked."""
+    down = np.tile(np.diag([1.0, -1.0, -1.0]), (6, 1, 1))
+    positions = np.column_stack([np.arange(6) * 0.5, np.zeros(6), np.full(6, 0.1)])
+    obstacle = positions[1:2] + [0.0, 0.0, 0.06]  # 6 cm behind the TCP: between the fingers, behind the pads
+    assert hand_collision_counts(positions[1:2], down[1:2], obstacle)[0] == 1
+    scores = np.array([0.9, 0.8, 0.7, 0.7, 0.3, -1.0])
+    free, collided = collision_filter(scores, positions, down, obstacle, min_score=0.5)
+    assert free.tolist() == [True, False, True, True, False, False] and collided == 1
+    few = CollisionConfig(max_checks=3)
+    free, collided = collision_filter(scores, positions, down, obstacle, min_score=0.0, config=few)
+    assert free.tolist() == [True, False, True, False, False, False] and collided == 1
+    # A known table that the straight-down fingertips reach below drops them all.
+    free, collided = collision_filter(scores, positions, down, np.zeros((0, 3)), min_score=0.5, table_height=0.095)
+    assert not free.any() and collided == 4
+    free, _ = collision_filter(
+        scores, positions, down, np.zeros((0, 3)), min_score=0.5, table_height=0.095, table_filter=False
+    )
+    assert free.tolist() == [True, True, True, True, False, False]
