@@ -4,7 +4,9 @@ The weights are :data:`DEFAULT_WEIGHTS` (safetensors) and their model card is
 :data:`DEFAULT_CARD` (JSON: preset, data, training, validation, benchmark results,
 equivariance error, and the weights' SHA-256). Loading the default checks the file
 against the card's checksum, so a damaged or replaced file is refused rather than served
-under the card's name.
+under the card's name. The card served with any loaded model also holds
+``tensor_sha256``, the checksum of the tensors alone (:func:`~.weights_io.tensor_checksum`):
+equal for two files with the same weights and different metadata.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from typing import Any
 
 from .config import config_to_dict
 from .detection import Detector
-from .weights import WeightsError, load_weights, sha256_file
+from .weights_io import WeightsError, load_weights, sha256_file, tensor_checksum
 
 __all__ = ["DEFAULT_CARD", "DEFAULT_WEIGHTS", "default_card", "load_detector"]
 
@@ -33,8 +35,8 @@ def default_card() -> dict[str, Any]:
 def load_detector(path: Path | None = None, *, device: str = "cpu") -> tuple[Detector, dict[str, Any]]:
     """The detector for the weights at ``path`` (default: the bundled model) and its model card.
 
-    The card has at least ``name``, ``version``, ``trained``, ``parameters``, ``config``
-    and ``sha256``. For the bundled model it is :data:`DEFAULT_CARD`; for other files it
+    The card has at least ``name``, ``version``, ``trained``, ``parameters``, ``config``,
+    ``sha256`` (of the file) and ``tensor_sha256`` (of its tensors alone). For the bundled model it is :data:`DEFAULT_CARD`; for other files it
     is built from the file's metadata (``metadata`` holds all of it).
 
     Raises:
@@ -62,5 +64,11 @@ def load_detector(path: Path | None = None, *, device: str = "cpu") -> tuple[Det
             "trained": True,
             "metadata": metadata,
         }
-    card = {**card, "parameters": network.num_parameters(), "config": config_to_dict(network.config), "sha256": digest}
+    card = {
+        **card,
+        "parameters": network.num_parameters(),
+        "config": config_to_dict(network.config),
+        "sha256": digest,
+        "tensor_sha256": tensor_checksum(path),
+    }
     return Detector(network, device=device), card

@@ -53,7 +53,7 @@ def _start(preset: str | None, env: dict[str, str]) -> tuple[subprocess.Popen, s
 
         from orbitgrasp.model.config import get_preset
         from orbitgrasp.model.network import GraspQualityNet
-        from orbitgrasp.model.weights import save_weights
+        from orbitgrasp.model.weights_io import save_weights
 
         torch.manual_seed(0)
         weights = Path(tempfile.mkdtemp()) / f"random-{preset}.safetensors"

@@ -12,7 +12,7 @@ from orbitgrasp.model.benchmarks.network import synthetic_neighbourhoods
 from orbitgrasp.model.config import get_preset
 from orbitgrasp.model.orbit import orbit_directions, orbit_logits
 from orbitgrasp.model.testing import INVARIANT, POINTS, VECTORS, assert_equivariant, sh_rep
-from orbitgrasp.model.weights import WeightsError, sha256_file
+from orbitgrasp.model.weights_io import WeightsError, sha256_file, tensor_checksum
 
 
 def test_card_matches_the_weights():
@@ -29,20 +29,22 @@ def test_load_detector_serves_the_card():
     stored = default.default_card()
     assert card["name"] == stored["name"] and card["version"] == stored["version"]
     assert card["trained"] is True and card["sha256"] == stored["sha256"]
+    assert card["tensor_sha256"] == tensor_checksum(default.DEFAULT_WEIGHTS) != card["sha256"]
     assert card["config"] == stored["config"]
     assert detector.network.config == get_preset(stored["preset"])
     assert card["parameters"] == stored["parameters"] == detector.network.num_parameters()
 
 
 def test_a_damaged_file_is_refused(tmp_path, monkeypatch):
-    damaged = tmp_path / "default.safetensors"
-    shutil.copyfile(default.DEFAULT_WEIGHTS, damaged)
+    shipped, damaged = default.DEFAULT_WEIGHTS, tmp_path / "default.safetensors"
+    shutil.copyfile(shipped, damaged)
     raw = bytearray(damaged.read_bytes())
     raw[-1] ^= 0x01  # one bit of one weight
     damaged.write_bytes(bytes(raw))
     monkeypatch.setattr(default, "DEFAULT_WEIGHTS", damaged)
     with pytest.raises(WeightsError, match="does not match its model card"):
         default.load_detector()
+    assert tensor_checksum(damaged) != tensor_checksum(shipped)
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])

@@ -21,7 +21,7 @@ from orbitgrasp.model.training import (
     build_examples,
     split_scenes,
 )
-from orbitgrasp.model.weights import load_weights
+from orbitgrasp.model.weights_io import load_weights, tensor_checksum
 
 
 def _bundle(num_scenes: int = 3, contacts: int = 12, orientations: int = 8) -> TrainingBundle:
@@ -113,6 +113,7 @@ def test_a_few_steps_lower_the_loss(tmp_path: Path, bundle: TrainingBundle) -> N
         assert (tmp_path / name).stat().st_size > 0
     model, meta = load_weights(tmp_path / "model.safetensors")
     assert meta["version"] == "step-40"
+    assert card["tensor_sha256"] == tensor_checksum(tmp_path / "model.safetensors")
     for a, b in zip(model.state_dict().values(), trainer.model.state_dict().values()):
         assert torch.equal(a, b.cpu())
 

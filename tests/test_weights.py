@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import pytest
@@ -12,7 +13,13 @@ from safetensors.torch import save_file
 from orbitgrasp.model.benchmarks.network import synthetic_neighbourhoods
 from orbitgrasp.model.config import get_preset
 from orbitgrasp.model.network import GraspQualityNet
-from orbitgrasp.model.weights import WeightsError, load_weights, save_weights, sha256_file
+from orbitgrasp.model.weights_io import (
+    WeightsError,
+    load_weights,
+    save_weights,
+    sha256_file,
+    tensor_checksum,
+)
 
 
 @pytest.fixture
@@ -104,3 +111,36 @@ def test_refusals(tmp_path, model):
 
     with pytest.raises(WeightsError, match="shape mismatch"):
         load_weights(_rewrite(other, tmp_path / "g.safetensors", meta=declare_8))
+
+
+def test_tensor_checksum_ignores_the_card_and_sees_every_tensor(tmp_path, model):
+    card = {"name": "n", "training": {"wall_s": 12.3}}
+    a = save_weights(model, tmp_path / "a.safetensors", {"card": json.dumps(card)})
+    card["training"]["wall_s"] = 45.6  # a resumed run: same tensors, another card
+    b = save_weights(model, tmp_path / "b.safetensors", {"card": json.dumps(card)})
+    assert sha256_file(a) != sha256_file(b)
+    assert tensor_checksum(a) == tensor_checksum(b)
+    # The definition: sorted names, each with dtype, shape and bytes.
+    h = hashlib.sha256()
+    for name, t in sorted(model.state_dict().items()):
+        assert t.dtype == torch.float32
+        h.update(json.dumps([name, "F32", list(t.shape)]).encode() + b"\n")
+        h.update(t.contiguous().numpy().tobytes())
+    assert tensor_checksum(a) == h.hexdigest()
+
+    first = next(iter(model.state_dict()))
+
+    def nudged(t):
+        changed = t[first].clone()
+        changed.view(-1)[0] = torch.nextafter(changed.view(-1)[0], torch.tensor(float("inf")))
+        return {**t, first: changed}
+
+    c = _rewrite(a, tmp_path / "c.safetensors", tensors=nudged)  # one value, one ulp
+    d = _rewrite(a, tmp_path / "d.safetensors", tensors=lambda t: {**t, first: t[first].double()})
+    e = _rewrite(a, tmp_path / "e.safetensors", tensors=lambda t: {**t, first: t[first].reshape(1, -1)})
+    f = _rewrite(a, tmp_path / "f.safetensors", tensors=lambda t: {**t, "extra": torch.zeros(0)})
+    sums = {tensor_checksum(p) for p in (a, c, d, e, f)}
+    assert len(sums) == 5
+    (tmp_path / "junk.safetensors").write_bytes(b"\xff" * 64)
+    with pytest.raises(WeightsError, match="not a safetensors file"):
+        tensor_checksum(tmp_path / "junk.safetensors")

@@ -72,5 +72,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     trainer = Trainer(bundle, args.out, config)
     card = trainer.fit(progress=not args.no_progress, max_steps=args.max_steps)
     print(json.dumps({"step": card["training"]["steps_done"], "validation": card["validation"],
-                      "weights": str(args.out / "model.safetensors"), "sha256": card["sha256"]}, indent=2))
+                      "weights": str(args.out / "model.safetensors"), "sha256": card["sha256"],
+                      "tensor_sha256": card["tensor_sha256"]}, indent=2))
     return 0

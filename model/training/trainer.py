@@ -14,7 +14,9 @@ the same weights as an unbroken one. Checkpoints are written atomically every
 
 Outputs in the run folder: ``checkpoint.pt``, ``log.csv`` (one row per logged step and
 per validation), ``curves.png`` (with matplotlib), ``model.safetensors`` (the final
-weights with a model card in its metadata) and ``card.json``.
+weights with a model card in its metadata) and ``card.json`` (the card with the file's
+``sha256`` and the ``tensor_sha256`` of its tensors alone, which two files with the same
+weights and different cards share).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from orbitgrasp.model.config import DEFAULT_PRESET, config_to_dict, get_preset
 from orbitgrasp.model.data.bundle import TrainingBundle
 from orbitgrasp.model.network import GraspQualityNet
 from orbitgrasp.model.orbit import orbit_logits
-from orbitgrasp.model.weights import save_weights, sha256_file
+from orbitgrasp.model.weights_io import save_weights, sha256_file, tensor_checksum
 
 from .dataset import Example, build_examples, feasible_mask, rotate_about_z, split_scenes
 
@@ -343,6 +345,7 @@ class Trainer:
         meta = {"name": card["name"], "version": card["version"], "card": json.dumps(card, sort_keys=True)}
         path = save_weights(self.model, self.out / "model.safetensors", metadata=meta)
         card["sha256"] = sha256_file(path)
+        card["tensor_sha256"] = tensor_checksum(path)
         (self.out / "card.json").write_text(json.dumps(card, indent=2) + "\n")
         return card
 

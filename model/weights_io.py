@@ -5,12 +5,17 @@ metadata ``{"format": "orbitgrasp.network/1", "config": <NetworkConfig JSON>, ..
 metadata (str -> str)}``. :func:`load_weights` rebuilds the network from the stored
 config and refuses missing/unexpected keys and shape mismatches with an error naming
 them; it never unpickles anything.
+
+Two checksums: :func:`sha256_file` pins a file's bytes (the bundled model's card holds
+it); :func:`tensor_checksum` covers the tensors alone, so two files with the same weights
+and different cards (a resumed training run's ``wall_s``) share it.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import struct
 from pathlib import Path
 
 import torch
@@ -20,7 +25,7 @@ from safetensors.torch import save_file
 from .config import config_from_dict, config_to_dict
 from .network import GraspQualityNet
 
-__all__ = ["FORMAT", "WeightsError", "load_weights", "save_weights", "sha256_file"]
+__all__ = ["FORMAT", "WeightsError", "load_weights", "save_weights", "sha256_file", "tensor_checksum"]
 
 FORMAT = "orbitgrasp.network/1"
 _RESERVED = ("format", "config")
@@ -93,4 +98,39 @@ def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
     with open(path, "rb") as f:
         while block := f.read(chunk):
             h.update(block)
+    return h.hexdigest()
+
+
+def tensor_checksum(path: str | Path) -> str:
+    """Hex SHA-256 of the tensors of a ``.safetensors`` file, without its metadata.
+
+    The hash runs over the tensors in sorted name order; each adds one line
+    ``["name", "dtype", [shape]]`` (JSON, the file's dtype names such as ``"F32"``) and then
+    its raw little-endian bytes as stored. Equal for two files whose tensors are equal
+    whatever their metadata (model card, ``wall_s``); any changed value, dtype, shape or
+    name changes it.
+
+    Raises:
+        WeightsError: not a readable safetensors file (bad header, data past its end).
+    """
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        size = f.seek(0, 2)
+        f.seek(0)
+        try:
+            (n,) = struct.unpack("<Q", f.read(8))
+            if n > size - 8:
+                raise ValueError(f"header of {n} bytes in a file of {size}")
+            header = json.loads(f.read(n))
+            base = 8 + n
+            for name in sorted(k for k in header if k != "__metadata__"):
+                info = header[name]
+                begin, end = (int(x) for x in info["data_offsets"])
+                if not 0 <= begin <= end <= size - base:
+                    raise ValueError(f"tensor {name!r} lies outside the file")
+                h.update(json.dumps([name, info["dtype"], info["shape"]]).encode() + b"\n")
+                f.seek(base + begin)
+                h.update(f.read(end - begin))
+        except (struct.error, ValueError, KeyError, TypeError) as exc:
+            raise WeightsError(f"{path}: not a safetensors file: {exc}") from exc
     return h.hexdigest()
