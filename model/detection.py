@@ -84,12 +84,14 @@ class DetectionConfig:
             dropped (the reference's "more than 15 degrees upwards").
         max_approach_angle_deg: if set, approaches more than this from straight down
             (``-z``) are dropped too.
-        table_height: z of the table plane (metres); neighbourhood centres are drawn
-            above it and, with ``table_filter``, finger boxes are kept above it by
-            backing off (:func:`orbitgrasp.model.orbit.table_backoff`). ``None``: fitted
+        table_height: the given table, the z of its plane (metres). ``None``: fitted
             when ``table_fit`` is set, else the lowest point of the cloud (then no
-            table filter: the lowest point is no table).
-        table_filter: apply the table back-off where the table is known (given or fitted).
+            table filter: the lowest point is no table). The table used, given or not,
+            is :attr:`Detection.table`: neighbourhood centres are drawn above it and,
+            with ``table_filter``, the stages get it where it is known.
+        table_filter: where the table is known (given or fitted), back the finger boxes
+            off it (:func:`orbitgrasp.model.orbit.table_backoff`) and check the swept
+            hand against it (:func:`cloud_collision_filter`).
         table_fit: thresholds of :func:`orbitgrasp.model.table.fit_table`, used when
             ``table_height`` is ``None``; ``None``: no fitting.
         collision: thresholds of the hand-versus-cloud check
@@ -290,9 +292,18 @@ class Candidates:
 
 
 def orbit_candidates(
-    hoods: Neighbourhoods, coefficients: Tensor, config: DetectionConfig, *, generator: torch.Generator | None = None
+    hoods: Neighbourhoods,
+    coefficients: Tensor,
+    config: DetectionConfig,
+    *,
+    table_height: float | None,
+    generator: torch.Generator | None = None,
 ) -> Candidates:
-    """Decode the orbit of every inner point into poses, logits and filter masks."""
+    """Decode the orbit of every inner point into poses, logits and filter masks.
+
+    ``table_height``: z of the table the finger boxes are backed off from
+    (:func:`~orbitgrasp.model.orbit.table_backoff`; metres); ``None``: no back-off.
+    """
     inner = hoods.inner
     contacts = hoods.points[inner] + hoods.means[hoods.batch[inner]]
     normals = hoods.normals[inner]
@@ -304,8 +315,8 @@ def orbit_candidates(
     valid = upward_approach_mask(approaches, config.min_angle_to_up_deg)
     if config.max_approach_angle_deg is not None:
         valid &= -approaches[..., 2] >= math.cos(math.radians(config.max_approach_angle_deg))
-    if config.table_height is not None:
-        positions, clear = table_backoff(positions, rotations, config.table_height, config.gripper)
+    if table_height is not None:
+        positions, clear = table_backoff(positions, rotations, table_height, config.gripper)
         valid &= clear
     return Candidates(
         scene_index=hoods.scene_index[inner],
@@ -497,14 +508,12 @@ class Detector:
         """Orbit, filters (table, target, collision) and selection for one prepared cloud."""
         t0 = time.perf_counter()
         cloud, hoods, table = prepared.cloud, prepared.hoods, prepared.table
-        filter_height = table.height if (config.table_filter and table.known) else None
-        config = replace(config, table_height=filter_height)
-        cand = orbit_candidates(hoods, coefficients, config)
+        known_height = table.height if table.known else None
+        backoff_height = known_height if config.table_filter else None
+        cand = orbit_candidates(hoods, coefficients, config, table_height=backoff_height)
         if prepared.target is not None:
             cand = restrict_to_target(cand, prepared.target)
-        cand, collisions = cloud_collision_filter(
-            cand, cloud.points, config, table_height=table.height if table.known else None
-        )
+        cand, collisions = cloud_collision_filter(cand, cloud.points, config, table_height=known_height)
         grasps, best_prob = select_grasps(cand, config)
         m = cloud.points.shape[0]
         point_quality = np.full(m, np.nan)

@@ -85,6 +85,24 @@ def test_filters_change_the_answer_as_documented(detector, scene):
     assert np.all(np.isfinite(with_coeffs.coefficients[predicted]))
 
 
+def test_a_fitted_table_reaches_the_filters_as_a_given_one_does(detector, scene):
+    # config.table_height is the given table only; the table used is Detection.table.
+    from orbitgrasp.model.orbit import table_backoff
+    from orbitgrasp.model.table import TableFitConfig
+
+    fit = DetectionConfig(table_fit=TableFitConfig(), min_quality=0.0, nms_translation=0.0)
+    fitted = detector.detect(scene.points, camera_position=scene.camera_position, config=fit, num_centers=5)
+    assert fitted.table.source == "fit" and fit.table_height is None
+    given = DetectionConfig(table_height=fitted.table.height, min_quality=0.0, nms_translation=0.0)
+    same = detector.detect(scene.points, camera_position=scene.camera_position, config=given, num_centers=5)
+    assert same.table.source == "given" and len(same.grasps) == len(fitted.grasps) > 0
+    np.testing.assert_array_equal(same.grasps.positions, fitted.grasps.positions)
+    # Backed off from the fitted table: backing off again would not move a grasp.
+    g = fitted.grasps
+    moved, clear = table_backoff(torch.from_numpy(g.positions), torch.from_numpy(g.rotations), fitted.table.height)
+    assert bool(clear.all()) and np.allclose(moved.numpy(), g.positions)
+
+
 def test_nms_keeps_the_best_of_duplicates_and_treats_the_half_turn_as_equal():
     r = torch.eye(3, dtype=torch.float64)
     half_turn = torch.diag(torch.tensor([-1.0, -1.0, 1.0], dtype=torch.float64))
