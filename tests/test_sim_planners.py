@@ -11,11 +11,11 @@ import torch
 
 from orbitgrasp.model.cloud import PreprocessConfig
 from orbitgrasp.model.collision import CollisionConfig
-from orbitgrasp.model.detection import DetectionConfig
+from orbitgrasp.model.detection import Candidates, DetectionConfig, cloud_collision_filter
 from orbitgrasp.model.grasp import PANDA
 from orbitgrasp.model.orbit import table_backoff
 from orbitgrasp.model.synthetic import synthetic_depth_scene
-from orbitgrasp.simulator.baseline import BaselineConfig, BaselinePlanner
+from orbitgrasp.simulator.baseline import BaselineConfig, BaselinePlanner, score_candidates
 from orbitgrasp.simulator.planners import (
     GraspPlanner,
     HttpPlanner,
@@ -166,6 +166,81 @@ def test_baseline_on_the_synthetic_depth_scene_is_fast_enough():
     assert len(result.grasps) > 0
     assert (result.grasps.positions[:, 2] > scene.table_height).all()
     assert result.timing["score"] < 1.0
+
+
+def palm_wall_scene():
+    """The box scene, a contact on the box's +y face and a tall wall only the palm can reach.
+
+    The hand's closing axis is the contact normal (+y) for every approach on the orbit, so
+    the fingers and the gap behind the pads stay within ``max_opening / 2 + finger_box[1]``
+    of the TCP along y; the wall stands 7 cm from the TCP, inside the 20 cm hand body.
+    Returns ``(points, wall, contact (1, 3), normal (1, 3))``.
+    """
+    points, _ = box_scene()
+    contact = np.array([[BOX_XY[0], BOX_XY[1] + BOX_SIZE[1] / 2, TABLE + 0.05]])
+    normal = np.array([[0.0, 1.0, 0.0]])
+    wall_y = contact[0, 1] - PANDA.tcp_offset + 0.07
+    assert PANDA.max_opening / 2 + PANDA.finger_box[1] < 0.07 < CollisionConfig().palm_size[1] / 2
+    x, z = np.meshgrid(np.arange(0.0, 0.3, 0.004), np.arange(TABLE, TABLE + 0.3, 0.004))
+    wall = np.stack([x.ravel(), np.full(x.size, wall_y), z.ravel()], axis=1)
+    return points.astype(np.float64), wall, contact, normal
+
+
+def baseline_scores(cloud, contact, normal, config):
+    above = cloud[cloud[:, 2] > TABLE + config.collision.table_margin]
+    return score_candidates(
+        contact, normal, above, np.tile([0.0, 0.0, 1.0], (len(above), 1)),
+        table_height=TABLE, scene_top=float(cloud[:, 2].max()), config=config,
+        generator=torch.Generator().manual_seed(0),
+    )
+
+
+def test_baseline_and_detector_drop_a_grasp_whose_palm_meets_a_wall():
+    points, wall, contact, normal = palm_wall_scene()
+    walled = np.concatenate([points, wall])
+    config = BaselineConfig(orbit_samples=36)
+    free = baseline_scores(points, contact, normal, config)
+    assert free.valid.any()  # top-down grasps of the box, without the wall
+    blocked = baseline_scores(walled, contact, normal, config)
+    assert not blocked.valid.any() and blocked.collisions == free.collisions + int(free.valid.sum())
+    # The hand body, not the fingers, meets the wall: with a tiny hand body the wall
+    # changes nothing.
+    small = BaselineConfig(orbit_samples=36, collision=CollisionConfig(palm_size=(1e-3, 1e-3, 1e-3)))
+    assert torch.equal(
+        baseline_scores(walled, contact, normal, small).valid, baseline_scores(points, contact, normal, small).valid
+    )
+    # The detector's stage, given the same poses as candidates, keeps and drops the same.
+    a = free.valid.shape[1]
+    cand = Candidates(
+        scene_index=torch.zeros(1, dtype=torch.int64),
+        contacts=torch.from_numpy(contact).float(),
+        normals=torch.from_numpy(normal).float(),
+        approaches=free.rotations[..., 2].float(),
+        rotations=free.rotations.float(),
+        positions=free.positions.float(),
+        logits=torch.full((1, a), 5.0),
+        valid=free.valid.clone(),
+        coefficients=torch.zeros(1, 1),
+    )
+    kept, collided = cloud_collision_filter(cand, points, DetectionConfig(), table_height=TABLE)
+    assert torch.equal(kept.valid, free.valid) and collided == 0
+    dropped, collided = cloud_collision_filter(cand, walled, DetectionConfig(), table_height=TABLE)
+    assert not dropped.valid.any() and collided == int(free.valid.sum())
+
+
+def test_baseline_plans_no_grasp_whose_palm_meets_the_wall():
+    # Both cameras: the box's +y face, the wall's side, is observed.
+    points, cams = box_scene(cameras=(CAMERA, CAMERA_BEHIND))
+    _, wall, _, _ = palm_wall_scene()
+    walled = np.concatenate([points, wall]).astype(np.float32)
+    walled_cams = np.concatenate([cams, np.broadcast_to(CAMERA_BEHIND, wall.shape)])
+
+    def on_the_wall_face(grasps):
+        on_box = np.abs(grasps.contacts[:, :2] - BOX_XY).max(axis=1) < BOX_SIZE.max() / 2 + 0.003
+        return int((on_box & (grasps.normals[:, 1] > 0.9)).sum())
+
+    assert on_the_wall_face(BaselinePlanner(seed=0).plan(points, cams, table_height=TABLE).grasps) > 0
+    assert on_the_wall_face(BaselinePlanner(seed=0).plan(walled, walled_cams, table_height=TABLE).grasps) == 0
 
 
 # --------------------------------------------------------------------------- cameras
