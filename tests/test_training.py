@@ -1,7 +1,11 @@
-"""Training: bundle round trip, examples, balanced loss, AP, learning, exact resume."""
+"""Training: bundle round trip, examples, balanced loss, AP, learning, exact resume (weights,
+RNG states, log), checksums of the exported weights."""
 
 from __future__ import annotations
 
+import csv
+import json
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -21,7 +25,7 @@ from orbitgrasp.model.training import (
     build_examples,
     split_scenes,
 )
-from orbitgrasp.model.weights_io import load_weights, tensor_checksum
+from orbitgrasp.model.weights_io import load_weights, sha256_file, tensor_checksum
 
 
 def _bundle(num_scenes: int = 3, contacts: int = 12, orientations: int = 8) -> TrainingBundle:
@@ -118,19 +122,75 @@ def test_a_few_steps_lower_the_loss(tmp_path: Path, bundle: TrainingBundle) -> N
         assert torch.equal(a, b.cpu())
 
 
+def _log(folder: Path) -> list[dict[str, str]]:
+    with (folder / "log.csv").open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
 def test_a_resumed_run_reaches_the_same_weights_as_an_unbroken_one(tmp_path: Path, bundle: TrainingBundle) -> None:
-    config = replace(CFG, steps=6, val_every=100)
+    config = replace(CFG, steps=6, val_every=100, log_every=1)
     unbroken = Trainer(bundle, tmp_path / "a", config)
     unbroken.fit(progress=False)
     first = Trainer(bundle, tmp_path / "b", config)
     first.fit(progress=False, max_steps=3)  # stops and checkpoints at step 3
+    # A kill after two more logged steps, before the next checkpoint: the folder holds
+    # the step-3 checkpoint and log rows up to step 5.
+    shutil.copyfile(tmp_path / "b" / "checkpoint.pt", tmp_path / "step3.pt")
+    Trainer(bundle, tmp_path / "b", config).fit(progress=False, max_steps=2)
+    assert [r["step"] for r in _log(tmp_path / "b")] == ["1", "2", "3", "4", "5"]
+    shutil.copyfile(tmp_path / "step3.pt", tmp_path / "b" / "checkpoint.pt")
     resumed = Trainer(bundle, tmp_path / "b", config)
     assert resumed.step == 3
     resumed.fit(progress=False)
     for (k, a), b in zip(unbroken.model.state_dict().items(), resumed.model.state_dict().values()):
         assert torch.equal(a, b), k
+    # The log holds every step once, with the unbroken run's losses (dropout is on: the
+    # restored RNG state gives the same masks).
+    a_log, b_log = _log(tmp_path / "a"), _log(tmp_path / "b")
+    assert [r["step"] for r in b_log] == [str(i) for i in range(1, 7)]
+    for ra, rb in zip(a_log, b_log):
+        assert (ra["step"], ra["loss"], ra["grad_norm"]) == (rb["step"], rb["loss"], rb["grad_norm"])
+    # Same tensors, so the same tensor checksum; the cards (wall_s) tell the files apart.
+    cards = [json.loads((tmp_path / d / "card.json").read_text()) for d in ("a", "b")]
+    assert cards[0]["tensor_sha256"] == cards[1]["tensor_sha256"] == tensor_checksum(tmp_path / "b" / "model.safetensors")
+    for card, d in zip(cards, ("a", "b")):
+        assert card["sha256"] == sha256_file(tmp_path / d / "model.safetensors")
     with pytest.raises(ValueError, match="different settings"):
         Trainer(bundle, tmp_path / "b", replace(config, lr=1e-3))
+
+
+def test_a_restart_without_a_checkpoint_drops_the_lost_run_s_log_rows(tmp_path: Path, bundle: TrainingBundle) -> None:
+    config = replace(CFG, steps=4, val_every=100, log_every=1)
+    Trainer(bundle, tmp_path, config).fit(progress=False, max_steps=2)
+    (tmp_path / "checkpoint.pt").unlink()  # killed before its first checkpoint
+    Trainer(bundle, tmp_path, config).fit(progress=False)
+    assert [r["step"] for r in _log(tmp_path)] == ["1", "2", "3", "4"]
+
+
+def test_the_checkpoint_loads_with_weights_only_and_holds_the_rng_states(tmp_path: Path, bundle: TrainingBundle) -> None:
+    trainer = Trainer(bundle, tmp_path, replace(CFG, steps=2))
+    trainer.fit(progress=False)
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert torch.equal(state["torch_rng"], torch.get_rng_state())
+    assert ("cuda_rng" in state) == (trainer.device.type == "cuda")
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_a_resumed_cuda_run_restores_the_device_rng(tmp_path: Path, bundle: TrainingBundle) -> None:
+    config = replace(CFG, steps=6, val_every=100, device="cuda")
+    first = Trainer(bundle, tmp_path, config)
+    first.fit(progress=False, max_steps=3)
+    at_checkpoint = torch.cuda.get_rng_state()
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert torch.equal(state["cuda_rng"].cpu(), at_checkpoint)
+    torch.cuda.manual_seed(12345)  # another process would start from the seed
+    resumed = Trainer(bundle, tmp_path, config)  # seeds, then restores
+    assert resumed.step == 3 and torch.equal(torch.cuda.get_rng_state(), at_checkpoint)
+    # The next dropout masks are the ones the unbroken run draws.
+    mask = torch.nn.functional.dropout(torch.ones(4096, device="cuda"), 0.5)
+    torch.cuda.set_rng_state(at_checkpoint)
+    assert torch.equal(mask, torch.nn.functional.dropout(torch.ones(4096, device="cuda"), 0.5))
 
 
 def test_bf16_edges_and_recomputation_are_runtime_settings(tmp_path: Path, bundle: TrainingBundle) -> None:

@@ -6,17 +6,21 @@ one half); AdamW (lr 1e-4, weight decay 3e-4), a linear warm-up then a cosine sc
 1% of the learning rate; gradient-norm clipping; dropout as configured in the preset.
 
 Resumable and reproducible: the example order of epoch ``e`` comes from ``(seed, e)``,
-each step's augmentation from ``(seed, step)``, and the checkpoint holds the model,
-optimizer, scheduler, step and torch's RNG state, so a run killed and resumed reaches
-the same weights as an unbroken one. Checkpoints are written atomically every
-``checkpoint_minutes`` and at exit (also on SIGINT/SIGTERM), and read back with
-``torch.load(weights_only=True)``.
+each step's augmentation from ``(seed, step)`` (numpy generators made for the purpose;
+no global numpy or Python random state is used), and the checkpoint holds the model,
+optimizer, scheduler, step and torch's RNG states -- the CPU generator and, on CUDA, the
+device's, which draws the dropout masks there -- so a run killed and resumed reaches the
+same weights as an unbroken one. Checkpoints are written atomically (temporary file,
+fsync, rename, fsync of the folder) every ``checkpoint_minutes`` and at exit (also on
+SIGINT/SIGTERM), and read back with ``torch.load(weights_only=True)`` (tensors, numbers
+and strings only).
 
 Outputs in the run folder: ``checkpoint.pt``, ``log.csv`` (one row per logged step and
-per validation), ``curves.png`` (with matplotlib), ``model.safetensors`` (the final
-weights with a model card in its metadata) and ``card.json`` (the card with the file's
-``sha256`` and the ``tensor_sha256`` of its tensors alone, which two files with the same
-weights and different cards share).
+per validation; on resume the rows after the checkpoint's step are dropped, since the
+resumed run writes them again), ``curves.png`` (with matplotlib), ``model.safetensors``
+(the final weights with a model card in its metadata) and ``card.json`` (the card with
+the file's ``sha256`` and the ``tensor_sha256`` of its tensors alone, which a resumed
+run shares with an unbroken one although the cards' ``wall_s`` differ).
 """
 
 from __future__ import annotations
@@ -28,9 +32,10 @@ import math
 import os
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import torch
@@ -166,7 +171,7 @@ class Trainer:
 
     # -- checkpoints ------------------------------------------------------------------
     def _checkpoint_state(self) -> dict[str, Any]:
-        return {
+        state = {
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
@@ -175,12 +180,14 @@ class Trainer:
             "torch_rng": torch.get_rng_state(),
             "config": json.dumps(self.config.to_dict(), sort_keys=True),
         }
+        if self.device.type == "cuda":
+            state["cuda_rng"] = torch.cuda.get_rng_state(self.device)  # uint8 tensor
+        return state
 
     def save_checkpoint(self) -> None:
-        path = self.out / "checkpoint.pt"
-        tmp = path.with_suffix(".pt.tmp")
-        torch.save(self._checkpoint_state(), tmp)
-        os.replace(tmp, path)
+        """Write ``checkpoint.pt`` atomically and durably: a crash leaves the old or the new one."""
+        state = self._checkpoint_state()
+        _write_durably(self.out / "checkpoint.pt", lambda f: torch.save(state, f), binary=True)
 
     def _load_checkpoint(self) -> None:
         state = torch.load(self.out / "checkpoint.pt", map_location=self.device, weights_only=True)
@@ -196,6 +203,12 @@ class Trainer:
         self.step = int(state["step"])
         self.elapsed_s = float(state["elapsed_s"])
         torch.set_rng_state(state["torch_rng"].cpu())
+        if self.device.type == "cuda":
+            if "cuda_rng" in state:
+                torch.cuda.set_rng_state(state["cuda_rng"].cpu(), self.device)
+            else:
+                log.warning("%s: the checkpoint has no CUDA RNG state (saved on CPU or by an older version): "
+                            "dropout masks after the resume differ from an unbroken run's", self.out)
         log.info("resumed %s at step %d", self.out, self.step)
 
     # -- one step ---------------------------------------------------------------------
@@ -283,6 +296,8 @@ class Trainer:
         fields = ["step", "elapsed_s", "lr", "loss", "accuracy", "grad_norm",
                   "val_loss", "val_accuracy", "val_balanced_accuracy", "val_ap", "val_positive_rate"]
         new_log = not log_path.exists()
+        if not new_log:
+            _truncate_log(log_path, self.step)
         previous = {}
         for sig in (signal.SIGINT, signal.SIGTERM):
             try:
@@ -348,6 +363,38 @@ class Trainer:
         card["tensor_sha256"] = tensor_checksum(path)
         (self.out / "card.json").write_text(json.dumps(card, indent=2) + "\n")
         return card
+
+
+def _write_durably(path: Path, write: Callable[[IO[Any]], object], *, binary: bool) -> None:
+    """Write ``path`` through ``write(file)`` into a temporary file, fsync it, rename it over
+    ``path`` and fsync the folder: after a crash ``path`` is the old file or the new one."""
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("wb") if binary else tmp.open("w", newline="") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _truncate_log(log_csv: Path, step: int) -> None:
+    """Drop the rows of ``log_csv`` logged after ``step`` (a resumed run logs them again)."""
+    with log_csv.open(newline="") as f:
+        lines = list(csv.reader(f))
+    if not lines:
+        return
+    header, rows = lines[0], lines[1:]
+    col = header.index("step")
+    # (a row cut short by a kill has fewer fields: dropped too)
+    keep = [r for r in rows if len(r) == len(header) and int(float(r[col])) <= step]
+    if len(keep) == len(rows):
+        return
+    _write_durably(log_csv, lambda f: csv.writer(f).writerows([header, *keep]), binary=False)
+    log.info("%s: dropped %d rows after step %d", log_csv, len(rows) - len(keep), step)
 
 
 def _hardware(device: torch.device) -> str:
