@@ -101,7 +101,7 @@ def test_the_collision_stage_checks_the_best_candidates_first() -> None:
     drops every other candidate unchecked."""
     down = np.tile(np.diag([1.0, -1.0, -1.0]), (6, 1, 1))
     positions = np.column_stack([np.arange(6) * 0.5, np.zeros(6), np.full(6, 0.1)])
-    obstacle = positions[1:2] + [0.0, 0.0, 0.06]  # 6 cm behind the TCP: between the fingers, behind the pads
+    obstacle = positions[1:2] + np.array([0.0, 0.0, 0.06])  # 6 cm behind the TCP: in the gap behind the pads
     assert hand_collision_counts(positions[1:2], down[1:2], obstacle)[0] == 1
     scores = np.array([0.9, 0.8, 0.7, 0.7, 0.3, -1.0])
     free, collided = collision_filter(scores, positions, down, obstacle, min_score=0.5)
