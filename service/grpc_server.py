@@ -23,7 +23,7 @@ from . import codec
 from ._proto import grasps_pb2, grasps_pb2_grpc
 from .core import DetectCall, response_payload
 from .deps import token_matches
-from .errors import ServiceError, as_service_error, validation_error
+from .errors import DeadlineExceeded, ServiceError, as_service_error, validation_error
 from .logs import new_request_id, request_id_var, valid_request_id
 from .metrics import Metrics
 from .predictor import Predictor
@@ -147,6 +147,8 @@ class GraspServicer(grasps_pb2_grpc.GraspServiceServicer):
                 log.error("internal error in %s: %r", route, exc, exc_info=exc)
                 err = ServiceError(500, f"internal error (request id {rid}); the traceback is in the service's log")
             code = _STATUS.get(err.status, grpc.StatusCode.INTERNAL if err.status >= 500 else grpc.StatusCode.INVALID_ARGUMENT)
+            if isinstance(err, DeadlineExceeded):
+                code = grpc.StatusCode.DEADLINE_EXCEEDED
             if "Retry-After" in err.headers:
                 context.set_trailing_metadata((("retry-after", err.headers["Retry-After"]),))
             await context.abort(code, err.detail)

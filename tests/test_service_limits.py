@@ -61,6 +61,11 @@ def test_a_token_guards_every_api_route_but_the_probes(strict, cloud):
         assert r.json()["field"] == "authorization"
         assert httpx.get(f"{strict}/v1/model", headers=headers).status_code == 401
         assert httpx.get(f"{strict}/metrics", headers=headers).status_code == 401
+        for docs in ("/openapi.json", "/docs", "/redoc"):
+            assert httpx.get(f"{strict}{docs}", headers=headers).status_code == 401, docs
+    for docs in ("/openapi.json", "/docs", "/redoc"):
+        assert httpx.get(f"{strict}{docs}", headers=AUTH).status_code == 200, docs
+    assert httpx.get(f"{strict}/openapi.json", headers=AUTH).json()["info"]["title"] == "OrbitGrasp"
     assert httpx.get(f"{strict}/healthz").status_code == 200
     assert httpx.get(f"{strict}/readyz").status_code == 200
     assert httpx.get(f"{strict}/v1/model", headers=AUTH).status_code == 200

@@ -224,7 +224,7 @@ def test_read_cloud_reads_npy_npz_and_ply(tmp_path: Path) -> None:
     (tmp_path / "bad.ply").write_text("ply\nformat ascii 1.0\nelement face 1\nend_header\n")
     with pytest.raises(ValueError, match="vertex"):
         read_cloud(tmp_path / "bad.ply")
-    with pytest.raises(ValueError, match="unknown cloud format '.txt'"):
+    with pytest.raises(ValueError, match=r"unknown cloud format '\.txt'"):
         read_cloud(tmp_path / "c.txt")
 
 
