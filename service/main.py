@@ -193,7 +193,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.ready = False
             lifecycle.begin_shutdown()  # a no-op when the server began it on the signal
             await lifecycle.stop_grpc()
-            await asyncio.to_thread(predictor.close, lifecycle.remaining())
+            # Keep back half the margin for the interpreter to exit within the setting.
+            await asyncio.to_thread(predictor.close, max(lifecycle.remaining() - lifecycle.margin_s / 2, 0.0))
             log.info("predictor closed")
 
     app = FastAPI(

@@ -386,7 +386,7 @@ class Predictor:
             left = self._admitted
         if left:
             log.warning("closing with %d requests' stages still running", left)
-        self.batcher.close(timeout=max(deadline - time.monotonic(), 0.1))
+        self.batcher.close(timeout=max(deadline - time.monotonic(), 0.0))
         self._pool.shutdown(wait=False, cancel_futures=True)
 
 
