@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 __all__ = ["Settings"]
@@ -38,6 +38,15 @@ class Settings(BaseSettings):
     # --- security
     token: SecretStr | None = Field(None, description="if set, every API route needs 'Authorization: Bearer <token>'")
     cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins; empty: CORS off")
+
+    @field_validator("token", mode="before")
+    @classmethod
+    def _blank_token_is_none(cls, value: object) -> object:
+        """An empty or whitespace token (``ORBITGRASP_TOKEN=""``, compose's ``${ORBITGRASP_TOKEN:-}``) is no token."""
+        raw = value.get_secret_value() if isinstance(value, SecretStr) else value
+        if isinstance(raw, str) and not raw.strip():
+            return None
+        return value
 
     # --- limits
     max_body_bytes: int = Field(32 * 1024 * 1024, ge=1024, description="larger request bodies get 413")
