@@ -9,8 +9,8 @@ The hand is a union of axis-aligned boxes in the hand frame of :mod:`orbitgrasp.
 - the volume between the fingers behind the pads (``|x| <= gap_half_width``,
   ``|y| < max_opening / 2``, from ``finger_depth`` behind the tips back to the finger
   boxes' rear end): an object may sit between the pads, not deeper;
-- the hand body (``palm_size``), from the flange (``tcp_to_hand_origin`` behind the TCP)
-  forward.
+- the hand body (the gripper's ``palm_size``, or the config's override), from the
+  flange (``tcp_to_hand_origin`` behind the TCP) forward.
 
 Every box is swept ``approach_clearance`` back along ``-z``: the hand travels to the grasp
 along its approach from a pre-grasp that far back, and the union of the hand's poses on
@@ -20,10 +20,9 @@ A grasp collides when more than ``max_points`` cloud points lie inside the (``ma
 inflated) boxes. Points within ``table_margin`` above a known table are the table, and are
 ignored here: :func:`hand_lowest_z` checks the same swept boxes against the table plane
 exactly (:func:`orbitgrasp.model.orbit.table_backoff` only moves the fingers of the grasp
-pose clear; the palm, 20 cm wide, or a pre-grasp below a slightly upward approach can
-still reach into the table). Only
-observed points are obstacles: a finger entering an object through a face no camera saw
-is not detected.
+pose clear; the palm (the Panda's is 20 cm wide) or a pre-grasp below a slightly upward
+approach can still reach into the table). Only observed points are obstacles: a finger
+entering an object through a face no camera saw is not detected.
 
 :func:`collision_filter` is the stage every planner that filters by collision runs (the
 detector's :func:`~orbitgrasp.model.detection.cloud_collision_filter`, the benchmark's
@@ -56,8 +55,8 @@ class CollisionConfig:
     """Thresholds of the cloud collision check (lengths in metres).
 
     Attributes:
-        palm_size: full extents ``(x, y, z)`` of the hand body, from the flange forward
-            (default: the Panda hand, 6.3 x 20.1 x 6.6 cm).
+        palm_size: full extents ``(x, y, z)`` of the hand body, from the flange forward;
+            ``None`` (default): the gripper's own, :attr:`GripperSpec.palm_size`.
         gap_half_width: half-extent along ``x`` of the volume between the fingers behind
             the pads.
         margin: every box is inflated by this on each side.
@@ -72,7 +71,7 @@ class CollisionConfig:
             checked per cloud; the others are dropped when the check is on.
     """
 
-    palm_size: tuple[float, float, float] = (0.063, 0.201, 0.066)
+    palm_size: tuple[float, float, float] | None = None
     gap_half_width: float = 0.02
     margin: float = 0.0
     max_points: int = 0
@@ -81,10 +80,11 @@ class CollisionConfig:
     max_checks: int = 1024
 
     def __post_init__(self) -> None:
-        size = tuple(float(v) for v in self.palm_size)
-        if len(size) != 3 or not all(math.isfinite(v) and v > 0 for v in size):
-            raise InvalidInputError(f"palm_size must be 3 positive lengths, got {self.palm_size}", field="palm_size")
-        object.__setattr__(self, "palm_size", size)
+        if self.palm_size is not None:
+            size = tuple(float(v) for v in self.palm_size)
+            if len(size) != 3 or not all(math.isfinite(v) and v > 0 for v in size):
+                raise InvalidInputError(f"palm_size must be 3 positive lengths, got {self.palm_size}", field="palm_size")
+            object.__setattr__(self, "palm_size", size)
         for name in ("gap_half_width", "margin", "table_margin", "approach_clearance"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -106,7 +106,7 @@ def hand_boxes(gripper: GripperSpec = PANDA, config: CollisionConfig = Collision
     half_open, tip = gripper.max_opening / 2.0, gripper.tip_ahead_of_tcp
     finger_z = tip - fz / 2.0
     gap_front, gap_back = tip - gripper.finger_depth, tip - fz
-    px, py, pz = config.palm_size
+    px, py, pz = gripper.palm_size if config.palm_size is None else config.palm_size
     flange = -gripper.tcp_to_hand_origin
     centres = np.array(
         [

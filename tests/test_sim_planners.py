@@ -180,7 +180,7 @@ def palm_wall_scene():
     contact = np.array([[BOX_XY[0], BOX_XY[1] + BOX_SIZE[1] / 2, TABLE + 0.05]])
     normal = np.array([[0.0, 1.0, 0.0]])
     wall_y = contact[0, 1] - PANDA.tcp_offset + 0.07
-    assert PANDA.max_opening / 2 + PANDA.finger_box[1] < 0.07 < CollisionConfig().palm_size[1] / 2
+    assert PANDA.max_opening / 2 + PANDA.finger_box[1] < 0.07 < PANDA.palm_size[1] / 2
     x, z = np.meshgrid(np.arange(0.0, 0.3, 0.004), np.arange(TABLE, TABLE + 0.3, 0.004))
     wall = np.stack([x.ravel(), np.full(x.size, wall_y), z.ravel()], axis=1)
     return points.astype(np.float64), wall, contact, normal
