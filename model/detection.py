@@ -24,6 +24,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import Tensor
 
 from .cloud import (
@@ -56,9 +57,11 @@ __all__ = [
     "Detection",
     "DetectionConfig",
     "Detector",
+    "Funnel",
     "Grasps",
     "Prepared",
     "cloud_collision_filter",
+    "object_widths",
     "orbit_candidates",
     "predict_coefficients",
     "predict_coefficients_batch",
@@ -70,6 +73,9 @@ __all__ = [
 
 #: Least distance (metres) at which target indices are matched to the preprocessed cloud.
 TARGET_MATCH_MIN = 0.001
+
+#: Points less than this (metres) above a known table are not part of an object's width.
+OBJECT_WIDTH_TABLE_MARGIN = 0.004
 
 
 @dataclass(frozen=True)
@@ -142,10 +148,13 @@ class Grasps:
     Attributes:
         positions: ``(G, 3)`` tool centre points.
         rotations: ``(G, 3, 3)`` hand frames ``[x, y, z]`` (z approach, y closing).
-        widths: ``(G,)`` opening to pre-shape the hand to.
+        widths: ``(G,)`` opening to pre-shape the hand to (the gripper's maximum opening).
         qualities: ``(G,)`` predicted success probabilities.
         contacts: ``(G, 3)`` the point the near finger rests by; normals ``(G, 3)`` there.
         scene_index: ``(G,)`` row of the contact in the preprocessed cloud.
+        object_widths: ``(G,)`` extent along the closing axis (hand ``y``) of the observed
+            points between the open finger pads (:func:`object_widths`), metres; NaN where
+            not measured. A lower bound where the camera sees one side of the object only.
     """
 
     positions: np.ndarray
@@ -155,6 +164,11 @@ class Grasps:
     contacts: np.ndarray
     normals: np.ndarray
     scene_index: np.ndarray
+    object_widths: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.object_widths is None:
+            self.object_widths = np.full(len(self), np.nan)
 
     def __len__(self) -> int:
         return int(self.qualities.shape[0])
@@ -177,6 +191,52 @@ class Grasps:
         return Grasps(**{k: getattr(self, k)[index] for k in self.__dataclass_fields__})
 
 
+@dataclass(frozen=True)
+class Funnel:
+    """How much of a cloud survived each stage of the pipeline (why an answer is empty).
+
+    Up to ``collision`` the counts are candidate orientations (a point's orbit holds
+    ``orbit_samples`` of them), from ``grasps`` on they are grasps (one per point at most).
+
+    Attributes:
+        input_points: points received.
+        points: points after preprocessing (workspace crop, outliers, voxel grid).
+        candidates: orbit orientations of the points predicted for (the inner points of
+            the neighbourhoods).
+        approach: those whose approach passes the direction filters (not upwards, within
+            ``max_approach_angle_deg`` of straight down).
+        table: those whose finger boxes clear the known table (after backing off).
+        target: those whose contact is on the target (all of them without a target).
+        quality: those predicted at or above ``min_quality``.
+        collision: those whose hand, swept over the approach, meets neither the cloud nor
+            the table (the most probable ``max_checks`` are checked, the rest dropped; no
+            check: ``quality``).
+        grasps: points left with a grasp (their best remaining orientation).
+        nms: grasps left after non-maximum suppression.
+        returned: grasps returned (``top_k``).
+    """
+
+    input_points: int = 0
+    points: int = 0
+    candidates: int = 0
+    approach: int = 0
+    table: int = 0
+    target: int = 0
+    quality: int = 0
+    collision: int = 0
+    grasps: int = 0
+    nms: int = 0
+    returned: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        """The counts in pipeline order."""
+        return {name: getattr(self, name) for name in self.__dataclass_fields__}
+
+    def empty_stage(self) -> str | None:
+        """The first stage that left nothing (``None`` when grasps were returned)."""
+        return next((name for name, n in self.as_dict().items() if n == 0), None)
+
+
 @dataclass
 class Detection:
     """What :meth:`Detector.detect` returns: grasps and what led to them.
@@ -193,6 +253,7 @@ class Detection:
         table: the table plane used (given, fitted or the lowest point).
         target: ``(M,)`` bool, the target's points, or ``None`` without a target.
         collisions: candidate orientations dropped by the cloud collision check.
+        funnel: counts after each stage (:class:`Funnel`).
     """
 
     grasps: Grasps
@@ -205,6 +266,7 @@ class Detection:
     table: TableEstimate | None = None
     target: np.ndarray | None = None
     collisions: int = 0
+    funnel: Funnel = field(default_factory=Funnel)
 
 
 @dataclass
@@ -278,6 +340,8 @@ class Candidates:
         approaches: ``(Q, A, 3)``; rotations ``(Q, A, 3, 3)``; positions ``(Q, A, 3)`` TCPs.
         logits: ``(Q, A)``; valid ``(Q, A)`` bool after the geometric filters.
         coefficients: ``(Q, K)``.
+        counts: valid orientations after each filter so far (``candidates``, ``approach``,
+            ``table``, and ``target`` after :func:`restrict_to_target`).
     """
 
     scene_index: Tensor
@@ -289,6 +353,7 @@ class Candidates:
     logits: Tensor
     valid: Tensor
     coefficients: Tensor
+    counts: dict[str, int] = field(default_factory=dict)
 
 
 def orbit_candidates(
@@ -315,9 +380,11 @@ def orbit_candidates(
     valid = upward_approach_mask(approaches, config.min_angle_to_up_deg)
     if config.max_approach_angle_deg is not None:
         valid &= -approaches[..., 2] >= math.cos(math.radians(config.max_approach_angle_deg))
+    counts = {"candidates": int(valid.numel()), "approach": int(valid.sum())}
     if table_height is not None:
         positions, clear = table_backoff(positions, rotations, table_height, config.gripper)
         valid &= clear
+    counts["table"] = int(valid.sum())
     return Candidates(
         scene_index=hoods.scene_index[inner],
         contacts=contacts,
@@ -328,13 +395,15 @@ def orbit_candidates(
         logits=logits,
         valid=valid,
         coefficients=coeffs,
+        counts=counts,
     )
 
 
 def restrict_to_target(cand: Candidates, target: np.ndarray) -> Candidates:
     """Keep only the candidates whose contact is a target point (``target`` ``(M,)`` bool)."""
     on_target = torch.from_numpy(np.asarray(target, dtype=bool))[cand.scene_index]
-    return replace(cand, valid=cand.valid & on_target[:, None])
+    valid = cand.valid & on_target[:, None]
+    return replace(cand, valid=valid, counts={**cand.counts, "target": int(valid.sum())})
 
 
 def cloud_collision_filter(
@@ -398,14 +467,72 @@ def rotation_nms(positions: Tensor, rotations: Tensor, translation: float, rotat
     return torch.from_numpy(np.nonzero(keep)[0])
 
 
-def select_grasps(cand: Candidates, config: DetectionConfig, *, max_candidates: int = 2000) -> tuple[Grasps, Tensor]:
+def object_widths(
+    positions: np.ndarray,
+    rotations: np.ndarray,
+    points: np.ndarray,
+    gripper: GripperSpec = PANDA,
+    *,
+    table_height: float | None = None,
+) -> np.ndarray:
+    """The width of what each grasp holds: the observed points' extent along the closing axis.
+
+    A point counts when it lies in the finger pads' footprint: in the hand frame
+    (:mod:`orbitgrasp.model.grasp`), ``|x| <= finger_box[0] / 2`` (the pads' width),
+    ``tip_ahead_of_tcp - finger_depth <= z <= tip_ahead_of_tcp`` (the pads' length) and
+    ``|y| <= max_opening / 2`` (between the open pads). The width is ``max y - min y``
+    over those points.
+
+    Args:
+        positions: ``(G, 3)`` TCPs, world frame, metres.
+        rotations: ``(G, 3, 3)`` hand frames (columns ``x, y, z``).
+        points: ``(M, 3)`` observed world points.
+        gripper: the hand.
+        table_height: z of a known table; points less than
+            :data:`OBJECT_WIDTH_TABLE_MARGIN` above it are left out. ``None``: all count.
+
+    Returns:
+        ``(G,)`` metres, at most ``max_opening``; NaN where no point lies between the pads.
+        The camera often sees one side of an object only, so this is a lower bound.
+    """
+    pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    rot = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if table_height is not None:
+        pts = pts[pts[:, 2] >= table_height + OBJECT_WIDTH_TABLE_MARGIN]
+    widths = np.full(pos.shape[0], np.nan)
+    if pos.shape[0] == 0 or pts.shape[0] == 0:
+        return widths
+    half_x, half_y = gripper.finger_box[0] / 2.0, gripper.max_opening / 2.0
+    z_hi = gripper.tip_ahead_of_tcp
+    z_lo = z_hi - gripper.finger_depth
+    reach = math.sqrt(half_x**2 + half_y**2 + max(abs(z_lo), abs(z_hi)) ** 2)
+    tree = cKDTree(pts)
+    for i, near in enumerate(tree.query_ball_point(pos, reach, return_sorted=False)):
+        if not near:
+            continue
+        local = (pts[near] - pos[i]) @ rot[i]  # rows R^T (p - t): hand-frame coordinates
+        inside = (np.abs(local[:, 0]) <= half_x) & (np.abs(local[:, 1]) <= half_y)
+        inside &= (local[:, 2] >= z_lo) & (local[:, 2] <= z_hi)
+        if inside.any():
+            y = local[inside, 1]
+            widths[i] = float(y.max() - y.min())
+    return widths
+
+
+def select_grasps(
+    cand: Candidates, config: DetectionConfig, *, max_candidates: int = 2000
+) -> tuple[Grasps, Tensor, dict[str, int]]:
     """Best valid orientation per point, quality threshold, ranking, NMS, top-k.
 
-    Returns the grasps and the best probability per candidate point ``(Q,)``.
+    Returns the grasps, the best probability per candidate point ``(Q,)`` and the counts
+    ``grasps`` (points with an orientation at or above ``min_quality``), ``nms`` (left
+    after NMS, of the ``max_candidates`` best) and ``returned`` (after ``top_k``).
     """
     prob = torch.sigmoid(cand.logits).masked_fill(~cand.valid, 0.0)
     best_prob, best = prob.max(dim=1)
     rows = torch.nonzero(best_prob >= max(config.min_quality, 1e-12)).squeeze(-1)
+    counts = {"grasps": int(rows.numel())}
     rows = rows[torch.argsort(best_prob[rows], descending=True, stable=True)][:max_candidates]
     cols = best[rows]
     positions = cand.positions[rows, cols]
@@ -414,10 +541,12 @@ def select_grasps(cand: Candidates, config: DetectionConfig, *, max_candidates: 
         order = torch.argsort(positions[:, 2], descending=True, stable=True)
         rows, cols, positions, rotations = rows[order], cols[order], positions[order], rotations[order]
     keep = rotation_nms(positions.double(), rotations.double(), config.nms_translation, config.nms_rotation_deg)
+    counts["nms"] = int(keep.numel())
     if config.top_k is not None:
         keep = keep[: config.top_k]
     rows, cols = rows[keep], cols[keep]
     g = len(rows)
+    counts["returned"] = g
     grasps = Grasps(
         positions=cand.positions[rows, cols].double().numpy(),
         rotations=cand.rotations[rows, cols].double().numpy(),
@@ -427,7 +556,7 @@ def select_grasps(cand: Candidates, config: DetectionConfig, *, max_candidates: 
         normals=cand.normals[rows].double().numpy(),
         scene_index=cand.scene_index[rows].numpy(),
     )
-    return grasps, best_prob
+    return grasps, best_prob, counts
 
 
 class Detector:
@@ -513,8 +642,16 @@ class Detector:
         cand = orbit_candidates(hoods, coefficients, config, table_height=backoff_height)
         if prepared.target is not None:
             cand = restrict_to_target(cand, prepared.target)
+        quality_floor = max(config.min_quality, 1e-12)
+        passing = (torch.sigmoid(cand.logits) >= quality_floor) & cand.valid
+        counts = {"target": cand.counts["table"], **cand.counts, "quality": int(passing.sum())}
         cand, collisions = cloud_collision_filter(cand, cloud.points, config, table_height=known_height)
-        grasps, best_prob = select_grasps(cand, config)
+        counts["collision"] = int(((torch.sigmoid(cand.logits) >= quality_floor) & cand.valid).sum())
+        grasps, best_prob, selected = select_grasps(cand, config)
+        grasps.object_widths = object_widths(
+            grasps.positions, grasps.rotations, cloud.points, config.gripper, table_height=known_height
+        )
+        funnel = Funnel(input_points=cloud.stats.input, points=int(cloud.points.shape[0]), **counts, **selected)
         m = cloud.points.shape[0]
         point_quality = np.full(m, np.nan)
         np.fmax.at(point_quality, cand.scene_index.numpy(), best_prob.double().numpy())
@@ -537,6 +674,7 @@ class Detector:
             table=table,
             target=prepared.target,
             collisions=collisions,
+            funnel=funnel,
         )
 
     def detect(

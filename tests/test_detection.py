@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import torch
@@ -120,3 +122,62 @@ def test_bad_clouds_raise_typed_errors(detector):
         detector.detect(np.zeros((0, 3), dtype=np.float32))
     with pytest.raises(ValueError):
         DetectionConfig(min_quality=1.5)
+
+
+def box_surface(size=(0.10, 0.04, 0.06), spacing=0.002):
+    """Points and outward normals on the five visible faces of a box standing on z = 0."""
+    sx, sy, sz = size
+    pts, nrm = [], []
+    xs = np.arange(-sx / 2, sx / 2 + 1e-9, spacing)
+    ys = np.arange(-sy / 2, sy / 2 + 1e-9, spacing)
+    zs = np.arange(0.0, sz + 1e-9, spacing)
+    for sign in (-1.0, 1.0):
+        x, z = np.meshgrid(xs, zs)
+        pts.append(np.stack([x.ravel(), np.full(x.size, sign * sy / 2), z.ravel()], 1))
+        nrm.append(np.tile([0.0, sign, 0.0], (x.size, 1)))
+        y, z = np.meshgrid(ys, zs)
+        pts.append(np.stack([np.full(y.size, sign * sx / 2), y.ravel(), z.ravel()], 1))
+        nrm.append(np.tile([sign, 0.0, 0.0], (y.size, 1)))
+    x, y = np.meshgrid(xs, ys)
+    pts.append(np.stack([x.ravel(), y.ravel(), np.full(x.size, sz)], 1))
+    nrm.append(np.tile([0.0, 0.0, 1.0], (x.size, 1)))
+    return np.concatenate(pts), np.concatenate(nrm)
+
+
+def test_object_width_of_a_4_cm_box_between_the_pads():
+    from orbitgrasp.model.detection import object_widths
+
+    points, _ = box_surface()
+    top_down = np.array([[[-1.0, 0, 0], [0, 1.0, 0], [0, 0, -1.0]]])  # columns x, y (closing), z (approach)
+    across_x = np.array([[[0, -1.0, 0], [1.0, 0, 0], [0, 0, -1.0]]])  # closing along the 10 cm side
+    tcp = np.array([[0.0, 0.0, 0.04]])
+    assert abs(object_widths(tcp, top_down, points)[0] - 0.04) < 0.003
+    assert abs(object_widths(tcp, across_x, points)[0] - 0.08) < 0.003  # wider than the opening: capped
+    assert np.isnan(object_widths(tcp + np.array([0.5, 0, 0]), top_down, points)[0])  # nothing between the pads
+    # Points on the table are not the object's.
+    table = np.stack(np.meshgrid(np.linspace(-0.2, 0.2, 81), np.linspace(-0.2, 0.2, 81), [0.0]), -1).reshape(-1, 3)
+    low = np.array([[0.0, 0.0, 0.03]])
+    assert abs(object_widths(low, top_down, np.concatenate([points, table]), table_height=0.0)[0] - 0.04) < 0.003
+
+
+def test_detection_reports_object_width_and_the_funnel(detector):
+    points, normals = box_surface()
+    points = points + np.array([0.15, 0.15, 0.05])  # in the benchmark workspace, on its table
+    config = DetectionConfig(table_height=0.05, min_quality=0.5, collision=None)
+    det = detector.detect(points, normals=normals, config=config, num_centers=4)
+    g = det.grasps
+    assert len(g) > 0 and g.object_widths.shape == (len(g),)
+    across_y = np.abs(g.rotations[:, 1, 1]) > 0.95
+    assert across_y.any()
+    assert np.allclose(g.object_widths[across_y], 0.04, atol=0.004)
+    assert np.all(g.widths == config.gripper.max_opening)
+    counts = list(det.funnel.as_dict().values())
+    assert det.funnel.input_points == len(points) and det.funnel.returned == len(g)
+    assert all(a >= b for a, b in itertools.pairwise(counts[2:]))  # orientations, then grasps, only shrink
+    assert det.funnel.empty_stage() is None
+    # An answer left empty by a stage says which one.
+    strict = detector.detect(points, normals=normals, config=DetectionConfig(table_height=0.05, min_quality=1.0),
+                             num_centers=4)
+    assert len(strict.grasps) == 0 and strict.funnel.empty_stage() == "quality"
+    steep = DetectionConfig(table_height=0.05, min_angle_to_up_deg=180.0)
+    assert detector.detect(points, normals=normals, config=steep, num_centers=4).funnel.empty_stage() == "approach"
