@@ -267,6 +267,15 @@ def test_bench_list_and_small_run(capsys):
     ):
         assert key in rec
     assert rec["k"] == 2 and rec["points"] == 100 and rec["forward_backward_s"] > 0
+    # the dtype follows the CPU (auto), and the roofline is measured in the same run
+    from orbitgrasp.model.cpu import cpu_info, resolve_precision
+
+    assert rec["dtype"] == resolve_precision("auto", "cpu") and rec["cpu"] == cpu_info().describe()
+    roof = rec["roofline_gflops_per_s"]
+    assert roof["fp32"] > 0
+    if rec["dtype"] == "bf16":
+        assert roof["bf16"] > 0
+    assert 0 < rec["roofline_frac"] == pytest.approx(rec["gflops_per_s"] / (roof[rec["dtype"]] or roof["fp32"]))
 
 
 def test_checkpointing_gives_the_same_gradients():

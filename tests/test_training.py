@@ -95,7 +95,7 @@ def test_average_precision() -> None:
 
 
 CFG = TrainConfig(preset="tiny", steps=40, lr=3e-3, warmup_steps=2, val_fraction=0.34, val_every=10,
-                  log_every=5, checkpoint_minutes=60.0, threads=1)
+                  log_every=5, checkpoint_minutes=60.0, threads=1, edge_dtype="fp32")
 
 
 def _train_loss(trainer: Trainer) -> float:
@@ -210,3 +210,29 @@ def test_bf16_edges_and_recomputation_are_runtime_settings(tmp_path: Path, bundl
     assert resumed.step == 20
     with pytest.raises(ValueError, match="edge_dtype"):
         Trainer(bundle, tmp_path / "x", replace(CFG, edge_dtype="fp16"))
+
+
+def test_auto_edge_precision_follows_the_cpu_flags():
+    """bf16 only with hardware bf16 matmuls: AVX2-only CPUs (no amx_bf16 / avx512_bf16) get fp32."""
+    from orbitgrasp.model.cpu import fast_bf16, resolve_precision
+
+    avx2_only = {"sse4_2", "avx", "avx2", "fma", "f16c"}
+    assert not fast_bf16("cpu", flags=avx2_only)
+    assert resolve_precision("auto", "cpu", flags=avx2_only) == "fp32"
+    for flag in ("amx_bf16", "avx512_bf16"):
+        assert resolve_precision("auto", "cpu", flags=avx2_only | {flag, "avx512f"}) == "bf16"
+    assert resolve_precision("bf16", "cpu", flags=avx2_only) == "bf16"  # an explicit choice is kept
+    assert resolve_precision("fp32", "cpu", flags={"amx_bf16"}) == "fp32"
+    with pytest.raises(ValueError, match="precision"):
+        resolve_precision("fp16", "cpu")
+
+
+def test_the_trainer_resolves_auto_on_this_machine(bundle, tmp_path):
+    from orbitgrasp.model.cpu import resolve_precision
+
+    trainer = Trainer(bundle, tmp_path / "auto", replace(CFG, edge_dtype="auto"))
+    expected = resolve_precision("auto", "cpu")
+    assert trainer.edge_precision == expected
+    attention = [m for m in trainer.model.modules() if hasattr(m, "edge_dtype")]
+    want = torch.bfloat16 if expected == "bf16" else None
+    assert attention and all(m.edge_dtype == want for m in attention)

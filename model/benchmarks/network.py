@@ -33,13 +33,29 @@ import torch
 
 from ..cloud import PreprocessConfig, farthest_point_sampling, knn, preprocess
 from ..config import DEFAULT_PRESET, PRESETS, get_preset
+from ..cpu import PRECISIONS, cpu_info, fast_bf16, matmul_roofline, resolve_precision
 from ..network import GraspQualityNet, configure_cpu_allocator
 from ..synthetic import TABLE_HEIGHT, synthetic_depth_scene
 
-__all__ = ["ROOFLINE_GFLOPS", "main", "synthetic_neighbourhoods", "synthetic_scene"]
+__all__ = ["main", "rooflines", "synthetic_neighbourhoods", "synthetic_scene"]
 
-#: Measured matmul rooflines of the project's 2-core CPU (machine notes), GFLOP/s.
-ROOFLINE_GFLOPS = {"fp32": 170.0, "bf16": 450.0}
+_ROOFLINES: dict[str, dict[str, float | None]] = {}
+
+
+def rooflines(device: str = "cpu") -> dict[str, float | None]:
+    """Matmul rooflines of this machine, measured now (GFLOP/s, 2048-square products):
+    ``{"fp32": ..., "bf16": ...}``, bf16 only where it runs in hardware (else ``None``).
+    Measured once per process and device."""
+    if device not in _ROOFLINES:
+        bf16 = matmul_roofline(torch.bfloat16, device=device) if fast_bf16(device) else None
+        _ROOFLINES[device] = {"fp32": matmul_roofline(torch.float32, device=device), "bf16": bf16}
+    return _ROOFLINES[device]
+
+
+def _roofline_fields(gflops: float, dtype: str, device: str) -> dict[str, object]:
+    roof = rooflines(device)
+    ceiling = roof.get(dtype) or roof["fp32"]
+    return {"roofline_gflops_per_s": roof, "roofline_frac": gflops / ceiling if ceiling else None}
 
 #: Attention blocks recomputed in the training-step measurement's backward pass (as
 #: ``orbitgrasp train --recompute``; see ``GraspQualityNet.set_checkpointing``): none, as the
@@ -163,7 +179,9 @@ def measure(
         "dtype": dtype,
         "edges": edges,
         "gflops_per_s": flops / fwd / 1e9,
+        **_roofline_fields(flops / fwd / 1e9, dtype, device),
         "threads": torch.get_num_threads(),
+        "cpu": cpu_info().describe(),
     }
     if backward:
         model.train()
@@ -239,7 +257,7 @@ def so2_component(preset: str, points: int, *, device: str, dtype: str, repeat: 
         )
         t_ours, _ = _timed(ours, dev, repeat)
         t_naive, _ = _timed(naive, dev, max(1, repeat // 2))
-    roof = ROOFLINE_GFLOPS[dtype]
+    roof = rooflines(device).get(dtype) or rooflines(device)["fp32"]
     return {
         "component": "so2",
         "preset": preset,
@@ -253,6 +271,7 @@ def so2_component(preset: str, points: int, *, device: str, dtype: str, repeat: 
         "naive_s": t_naive,
         "naive_gflops_per_s": flops / t_naive / 1e9,
         "roofline_gflops_per_s": roof,
+        "cpu": cpu_info().describe(),
     }
 
 
@@ -333,9 +352,10 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument(
         "--dtype",
-        default="bf16",
-        choices=["fp32", "bf16"],
-        help="dtype of the per-edge computation",
+        default="auto",
+        choices=list(PRECISIONS),
+        help="dtype of the per-edge computation (auto: bf16 where the CPU has AMX or AVX512-BF16, "
+        "or the GPU supports it; else fp32)",
     )
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     ap.add_argument(
@@ -418,10 +438,16 @@ def main(argv: list[str] | None = None) -> int:
         if name not in PRESETS:
             print(f"error: unknown preset {name!r}; known: {', '.join(PRESETS)}", file=sys.stderr)
             return 2
+    asked = args.dtype
+    args.dtype = resolve_precision(asked, args.device)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     if not args.json:
+        roof = rooflines(args.device)
+        bf16 = f"{roof['bf16']:.0f}" if roof["bf16"] is not None else "n/a (no bf16 instructions)"
+        print(f"# cpu: {cpu_info().describe()}")
         print(
-            f"# device={args.device} dtype={args.dtype} threads={torch.get_num_threads()} load(1 min)={load:.2f}"
+            f"# device={args.device} dtype={args.dtype} ({asked}) threads={torch.get_num_threads()} "
+            f"load(1 min)={load:.2f}; matmul roofline measured now: fp32 {roof['fp32']:.0f} GFLOP/s, bf16 {bf16}"
         )
     ks = [args.k] if args.k else [1, 10]
     if (
@@ -469,7 +495,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(
                     f"{name:10s} k={k:<3d} params={rec['params'] / 1e6:.2f}M edges={rec['edges']} "
                     f"fwd={rec['forward_s']:.3f} s {rec['flops_forward'] / 1e9:.1f} GFLOP "
-                    f"({rec['gflops_per_s']:.0f} GFLOP/s) peak={rec['peak_mem_mb']:.0f} MB  fwd+bwd={fbs}"
+                    f"({rec['gflops_per_s']:.0f} GFLOP/s, {100 * rec['roofline_frac']:.0f}% of the {args.dtype} "
+                    f"roofline) peak={rec['peak_mem_mb']:.0f} MB  fwd+bwd={fbs}"
                 )
             sys.stdout.flush()
         if args.scene:

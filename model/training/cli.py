@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 from collections.abc import Sequence
 from dataclasses import fields
 from pathlib import Path
@@ -39,8 +40,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--device", default="cuda" if _cuda() else "cpu")
     p.add_argument("--threads", type=int, default=None, help="CPU threads for torch")
-    p.add_argument("--edge-dtype", choices=["fp32", "bf16"], default=d.edge_dtype,
-                   help="dtype of the attention's per-edge matmuls (bf16: AMX on CPU)")
+    p.add_argument("--edge-dtype", choices=["auto", "fp32", "bf16"], default=d.edge_dtype,
+                   help="dtype of the attention's per-edge matmuls (auto: bf16 where the CPU has AMX or "
+                   "AVX512-BF16 or the GPU supports it, else fp32)")
     p.add_argument("--recompute", choices=["none", "sampling", "all"], default=d.recompute,
                    help="attention blocks recomputed in the backward pass (less memory, more time)")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many more steps (resume later)")
@@ -70,6 +72,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     config = TrainConfig(**values, augment=not args.no_augment)
     bundle = TrainingBundle.load(args.data)
     trainer = Trainer(bundle, args.out, config)
+    if trainer.device.type == "cpu":
+        from orbitgrasp.model.cpu import cpu_info
+
+        print(f"cpu: {cpu_info().describe()}; edge precision {trainer.edge_precision} ({config.edge_dtype})",
+              file=sys.stderr)
     card = trainer.fit(progress=not args.no_progress, max_steps=args.max_steps)
     print(json.dumps({"step": card["training"]["steps_done"], "validation": card["validation"],
                       "weights": str(args.out / "model.safetensors"), "sha256": card["sha256"],

@@ -43,6 +43,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from orbitgrasp.model.config import DEFAULT_PRESET, config_to_dict, get_preset
+from orbitgrasp.model.cpu import PRECISIONS, resolve_precision
 from orbitgrasp.model.data.bundle import TrainingBundle
 from orbitgrasp.model.network import GraspQualityNet
 from orbitgrasp.model.orbit import orbit_logits
@@ -79,9 +80,10 @@ class TrainConfig:
     device: str = "cpu"
     amp: bool = True  # bf16 autocast on CUDA (ignored on CPU)
     threads: int | None = None  # torch intra-op threads on CPU (None: torch's default)
-    # per-edge matmuls of the attention in "fp32" or "bf16" (AMX on CPU: the fast setting
-    # of `orbitgrasp bench`; node features, norms and sums stay float32)
-    edge_dtype: str = "fp32"
+    # per-edge matmuls of the attention in "fp32" or "bf16" (node features, norms and sums
+    # stay float32); "auto": bf16 where the hardware has bf16 matmuls (AMX / AVX512-BF16 on
+    # CPU, a bf16 GPU), else fp32 (orbitgrasp.model.cpu.resolve_precision)
+    edge_dtype: str = "auto"
     # attention blocks recomputed in the backward pass (GraspQualityNet.set_checkpointing):
     # "none", "sampling" or "all", trading time for memory
     recompute: str = "none"
@@ -139,8 +141,10 @@ class Trainer:
         self.device = torch.device(config.device)
         if config.targets not in ("feasible", "all"):
             raise ValueError(f"targets must be 'feasible' or 'all', got {config.targets!r}")
-        if config.edge_dtype not in ("fp32", "bf16"):
-            raise ValueError(f"edge_dtype must be 'fp32' or 'bf16', got {config.edge_dtype!r}")
+        if config.edge_dtype not in PRECISIONS:
+            raise ValueError(f"edge_dtype must be one of {', '.join(PRECISIONS)}, got {config.edge_dtype!r}")
+        #: the edge precision this run uses ("auto" resolved on this machine)
+        self.edge_precision = resolve_precision(config.edge_dtype, self.device)
         use = feasible_mask(bundle) if config.targets == "feasible" else None
         train_scenes, val_scenes = split_scenes(bundle.num_scenes, config.val_fraction, config.seed)
         self.train_examples = build_examples(bundle, train_scenes, grasps=use)
@@ -159,7 +163,7 @@ class Trainer:
         }
         torch.manual_seed(config.seed)
         self.model = GraspQualityNet(get_preset(config.preset)).to(self.device)
-        self.model.set_edge_dtype(torch.bfloat16 if config.edge_dtype == "bf16" else None)
+        self.model.set_edge_dtype(torch.bfloat16 if self.edge_precision == "bf16" else None)
         self.model.set_checkpointing(config.recompute)
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, _lr_lambda(config))
@@ -193,7 +197,7 @@ class Trainer:
         state = torch.load(self.out / "checkpoint.pt", map_location=self.device, weights_only=True)
         saved = json.loads(state["config"])
         mine = self.config.to_dict()
-        ignore = {"device", "threads", "checkpoint_minutes", "log_every", "amp", "recompute"}
+        ignore = {"device", "threads", "checkpoint_minutes", "log_every", "amp", "recompute", "edge_dtype"}
         diff = {k for k in mine if k not in ignore and saved.get(k) != mine[k]}
         if diff:
             raise ValueError(f"{self.out} holds a run with different settings: {sorted(diff)}")
@@ -352,7 +356,7 @@ class Trainer:
             "preset": self.config.preset,
             "parameters": self.model.num_parameters(),
             "config": config_to_dict(self.model.config),
-            "training": {**self.config.to_dict(), "steps_done": self.step, "wall_s": round(self.elapsed_s, 1),
+            "training": {**self.config.to_dict(), "edge_precision": self.edge_precision, "steps_done": self.step, "wall_s": round(self.elapsed_s, 1),
                          "hardware": _hardware(self.device)},
             "data": self.data_info,
             "validation": val,
