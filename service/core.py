@@ -134,6 +134,7 @@ def response_payload(outcome: Outcome, options: GraspOptions, model: dict[str, A
             "position": g.positions[i].tolist(),
             "quaternion_xyzw": quats[i].tolist(),
             "width": float(g.widths[i]),
+            "object_width": None if np.isnan(g.object_widths[i]) else float(g.object_widths[i]),
             "quality": float(g.qualities[i]),
             "contact": g.contacts[i].tolist(),
             "normal": g.normals[i].tolist(),
@@ -154,6 +155,7 @@ def response_payload(outcome: Outcome, options: GraspOptions, model: dict[str, A
         )
     table = det.table
     body["table"] = {"height": table.height, "source": table.source} if table is not None else None
+    body["funnel"] = det.funnel.as_dict()
     body["timing"] = {k: det.timing[k] for k in ("preprocess", "inference", "postprocess")}
     body["server_timing"] = {
         "parse": outcome.timing.get("parse", 0.0),

@@ -186,10 +186,12 @@ class GraspServicer(grasps_pb2_grpc.GraspServiceServicer):
                         quality=g["quality"],
                         contact=grasps_pb2.Vec3(x=g["contact"][0], y=g["contact"][1], z=g["contact"][2]),
                         normal=grasps_pb2.Vec3(x=g["normal"][0], y=g["normal"][1], z=g["normal"][2]),
+                        **({} if g["object_width"] is None else {"object_width": g["object_width"]}),
                     )
                     for g in body["grasps"]
                 ],
                 table=grasps_pb2.Table(**body["table"]),
+                funnel=grasps_pb2.Funnel(**body["funnel"]),
                 timing=grasps_pb2.Timing(**body["timing"]),
                 server_timing=grasps_pb2.ServerTiming(**body["server_timing"]),
                 model=grasps_pb2.ModelRef(**body["model"]),

@@ -28,6 +28,7 @@ __all__ = [
     "ErrorItem",
     "ErrorResponse",
     "Float32Array",
+    "FunnelOut",
     "GraspOptions",
     "GraspOut",
     "GraspRequest",
@@ -184,7 +185,12 @@ class GraspOut(BaseModel):
     pose: list[list[float]] = Field(..., description="4 x 4 T_world_grasp, row-major")
     position: tuple[float, float, float] = Field(..., description="tool centre point, metres")
     quaternion_xyzw: tuple[float, float, float, float]
-    width: float = Field(..., description="opening to pre-shape the hand to, metres")
+    width: float = Field(..., description="opening to pre-shape the hand to (the gripper's maximum), metres")
+    object_width: float | None = Field(
+        None,
+        description="extent along the closing axis of the observed points between the open finger pads, metres "
+        "(a lower bound where one side of the object is seen); null when no point lies there",
+    )
     quality: float = Field(..., description="predicted success probability")
     contact: tuple[float, float, float] = Field(..., description="the point the near finger rests by")
     normal: tuple[float, float, float] = Field(..., description="outward surface normal there (= hand y)")
@@ -216,6 +222,25 @@ class ModelRef(BaseModel):
     trained: bool
 
 
+class FunnelOut(BaseModel):
+    """How much survived each stage: orbit orientations up to ``collision``, then grasps.
+
+    The first zero names the stage that left the answer empty.
+    """
+
+    input_points: int = Field(..., description="points received")
+    points: int = Field(..., description="points after preprocessing (workspace crop, outliers, voxel grid)")
+    candidates: int = Field(..., description="orbit orientations of the points predicted for")
+    approach: int = Field(..., description="... whose approach is not upwards and within max_approach_angle_deg")
+    table: int = Field(..., description="... whose fingers clear the table (given or fitted)")
+    target: int = Field(..., description="... on the target (all of them without a target)")
+    quality: int = Field(..., description="... predicted at or above min_quality")
+    collision: int = Field(..., description="... whose swept hand meets neither the cloud nor the table")
+    grasps: int = Field(..., description="points left with a grasp (their best remaining orientation)")
+    nms: int = Field(..., description="grasps left after non-maximum suppression")
+    returned: int = Field(..., description="grasps returned (top_k)")
+
+
 class TableOut(BaseModel):
     height: float = Field(..., description="z of the table plane used, metres")
     source: Literal["given", "fit", "lowest"] = Field(
@@ -237,6 +262,7 @@ class GraspResponse(BaseModel):
         None, description="per preprocessed point the best quality over its orbit (null / NaN: not predicted)"
     )
     table: TableOut
+    funnel: FunnelOut = Field(..., description="counts after each stage; says why an answer is empty")
     timing: Timing
     server_timing: ServerTiming
     model: ModelRef

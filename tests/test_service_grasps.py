@@ -49,6 +49,15 @@ def test_grasps_for_a_scene_cloud(server_url, cloud):
         assert np.allclose(pose[:3, 1], g["normal"], atol=1e-5)
         assert np.isclose(np.linalg.norm(g["quaternion_xyzw"]), 1.0)
     assert set(out["timing"]) == {"preprocess", "inference", "postprocess"}
+    funnel = out["funnel"]
+    assert list(funnel) == ["input_points", "points", "candidates", "approach", "table", "target", "quality",
+                            "collision", "grasps", "nms", "returned"]
+    assert funnel["input_points"] == len(points) and funnel["returned"] == len(out["grasps"])
+    assert funnel["candidates"] >= funnel["approach"] >= funnel["table"] >= funnel["collision"] >= funnel["returned"]
+    for g in out["grasps"]:
+        assert g["width"] == pytest.approx(0.08)
+        assert g["object_width"] is None or 0.0 <= g["object_width"] <= g["width"] + 1e-9
+    assert any(g["object_width"] is not None for g in out["grasps"])
     assert out["server_timing"]["batch_requests"] >= 1 and out["server_timing"]["batch_neighbourhoods"] >= 4
     assert out["server_timing"]["total"] >= out["timing"]["inference"]
     assert out["table"] == {"height": 0.05, "source": "given"}
@@ -232,3 +241,44 @@ def test_malformed_json_is_a_422(server_url, content):
 def test_unsupported_content_type_is_a_415(server_url):
     r = httpx.post(f"{server_url}/v1/grasps", content=b"points", headers={"content-type": "text/plain"})
     assert r.status_code == 415 and "application/octet-stream" in r.json()["detail"]
+
+
+def test_an_empty_answer_says_which_stage_left_nothing(server_url, cloud):
+    points, camera = cloud
+    body = {"points": points[:3000].tolist(), "camera_position": camera.tolist(), "num_centers": 1,
+            "min_quality": 1.0, "table_height": 0.05}
+    r = post(server_url, body)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["grasps"] == []
+    funnel = out["funnel"]
+    assert funnel["candidates"] > 0 and funnel["quality"] == 0 and funnel["returned"] == 0
+
+
+def test_grpc_answers_carry_the_funnel_and_object_widths(cloud):
+    import grpc
+    from conftest import free_port, start_server, stop_server
+
+    from orbitgrasp.service._proto import grasps_pb2, grasps_pb2_grpc
+
+    points, camera = cloud
+    port = free_port()
+    proc, url = start_server("--grpc-port", str(port), env={"ORBITGRASP_WARM_UP": "false"})
+    try:
+        body = {"points": points.tolist(), "camera_position": camera.tolist(), "num_centers": 2,
+                "min_quality": 0.0, "top_k": 5, "table_height": 0.05, "collision_check": False}
+        http = post(url, body).json()
+        arr = np.ascontiguousarray(points, dtype="<f4")
+        request = grasps_pb2.DetectRequest(
+            cloud=grasps_pb2.Float32Array(shape=list(arr.shape), data=arr.tobytes()),
+            camera_position=grasps_pb2.Vec3(x=camera[0], y=camera[1], z=camera[2]),
+            num_centers=2, min_quality=0.0, top_k=5, table_height=0.05, collision_check=False,
+        )
+        with grpc.insecure_channel(f"127.0.0.1:{port}") as channel:
+            reply = grasps_pb2_grpc.GraspServiceStub(channel).Detect(request, timeout=120)
+    finally:
+        stop_server(proc)
+    funnel = {f.name: v for f, v in reply.funnel.ListFields()}
+    assert {k: v for k, v in http["funnel"].items() if v} == funnel
+    widths = [g.object_width if g.HasField("object_width") else None for g in reply.grasps]
+    assert widths == pytest.approx([g["object_width"] for g in http["grasps"]])

@@ -112,7 +112,7 @@ class DetectRequest(_message.Message):
     def __init__(self, cloud: _Optional[_Union[Float32Array, _Mapping]] = ..., camera_position: _Optional[_Union[Vec3, _Mapping]] = ..., workspace: _Optional[_Union[Box, _Mapping]] = ..., num_centers: _Optional[int] = ..., orbit_samples: _Optional[int] = ..., min_quality: _Optional[float] = ..., top_k: _Optional[int] = ..., nms: _Optional[_Union[Nms, _Mapping]] = ..., max_approach_angle_deg: _Optional[float] = ..., table_height: _Optional[float] = ..., table_collision: _Optional[bool] = ..., collision_check: _Optional[bool] = ..., target: _Optional[_Union[Target, _Mapping]] = ..., gripper: _Optional[_Union[Gripper, _Mapping]] = ..., return_coefficients: _Optional[bool] = ..., return_point_quality: _Optional[bool] = ..., approach_clearance: _Optional[float] = ...) -> None: ...
 
 class Grasp(_message.Message):
-    __slots__ = ("pose", "position", "quaternion_xyzw", "width", "quality", "contact", "normal")
+    __slots__ = ("pose", "position", "quaternion_xyzw", "width", "quality", "contact", "normal", "object_width")
     POSE_FIELD_NUMBER: _ClassVar[int]
     POSITION_FIELD_NUMBER: _ClassVar[int]
     QUATERNION_XYZW_FIELD_NUMBER: _ClassVar[int]
@@ -120,6 +120,7 @@ class Grasp(_message.Message):
     QUALITY_FIELD_NUMBER: _ClassVar[int]
     CONTACT_FIELD_NUMBER: _ClassVar[int]
     NORMAL_FIELD_NUMBER: _ClassVar[int]
+    OBJECT_WIDTH_FIELD_NUMBER: _ClassVar[int]
     pose: _containers.RepeatedScalarFieldContainer[float]
     position: Vec3
     quaternion_xyzw: _containers.RepeatedScalarFieldContainer[float]
@@ -127,7 +128,34 @@ class Grasp(_message.Message):
     quality: float
     contact: Vec3
     normal: Vec3
-    def __init__(self, pose: _Optional[_Iterable[float]] = ..., position: _Optional[_Union[Vec3, _Mapping]] = ..., quaternion_xyzw: _Optional[_Iterable[float]] = ..., width: _Optional[float] = ..., quality: _Optional[float] = ..., contact: _Optional[_Union[Vec3, _Mapping]] = ..., normal: _Optional[_Union[Vec3, _Mapping]] = ...) -> None: ...
+    object_width: float
+    def __init__(self, pose: _Optional[_Iterable[float]] = ..., position: _Optional[_Union[Vec3, _Mapping]] = ..., quaternion_xyzw: _Optional[_Iterable[float]] = ..., width: _Optional[float] = ..., quality: _Optional[float] = ..., contact: _Optional[_Union[Vec3, _Mapping]] = ..., normal: _Optional[_Union[Vec3, _Mapping]] = ..., object_width: _Optional[float] = ...) -> None: ...
+
+class Funnel(_message.Message):
+    __slots__ = ("input_points", "points", "candidates", "approach", "table", "target", "quality", "collision", "grasps", "nms", "returned")
+    INPUT_POINTS_FIELD_NUMBER: _ClassVar[int]
+    POINTS_FIELD_NUMBER: _ClassVar[int]
+    CANDIDATES_FIELD_NUMBER: _ClassVar[int]
+    APPROACH_FIELD_NUMBER: _ClassVar[int]
+    TABLE_FIELD_NUMBER: _ClassVar[int]
+    TARGET_FIELD_NUMBER: _ClassVar[int]
+    QUALITY_FIELD_NUMBER: _ClassVar[int]
+    COLLISION_FIELD_NUMBER: _ClassVar[int]
+    GRASPS_FIELD_NUMBER: _ClassVar[int]
+    NMS_FIELD_NUMBER: _ClassVar[int]
+    RETURNED_FIELD_NUMBER: _ClassVar[int]
+    input_points: int
+    points: int
+    candidates: int
+    approach: int
+    table: int
+    target: int
+    quality: int
+    collision: int
+    grasps: int
+    nms: int
+    returned: int
+    def __init__(self, input_points: _Optional[int] = ..., points: _Optional[int] = ..., candidates: _Optional[int] = ..., approach: _Optional[int] = ..., table: _Optional[int] = ..., target: _Optional[int] = ..., quality: _Optional[int] = ..., collision: _Optional[int] = ..., grasps: _Optional[int] = ..., nms: _Optional[int] = ..., returned: _Optional[int] = ...) -> None: ...
 
 class Timing(_message.Message):
     __slots__ = ("preprocess", "inference", "postprocess")
@@ -172,7 +200,7 @@ class ModelRef(_message.Message):
     def __init__(self, name: _Optional[str] = ..., version: _Optional[str] = ..., trained: _Optional[bool] = ...) -> None: ...
 
 class DetectResponse(_message.Message):
-    __slots__ = ("grasps", "cloud_points", "coefficients", "point_quality", "table", "timing", "server_timing", "model", "request_id")
+    __slots__ = ("grasps", "cloud_points", "coefficients", "point_quality", "table", "timing", "server_timing", "model", "request_id", "funnel")
     GRASPS_FIELD_NUMBER: _ClassVar[int]
     CLOUD_POINTS_FIELD_NUMBER: _ClassVar[int]
     COEFFICIENTS_FIELD_NUMBER: _ClassVar[int]
@@ -182,6 +210,7 @@ class DetectResponse(_message.Message):
     SERVER_TIMING_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
     REQUEST_ID_FIELD_NUMBER: _ClassVar[int]
+    FUNNEL_FIELD_NUMBER: _ClassVar[int]
     grasps: _containers.RepeatedCompositeFieldContainer[Grasp]
     cloud_points: Float32Array
     coefficients: Float32Array
@@ -191,7 +220,8 @@ class DetectResponse(_message.Message):
     server_timing: ServerTiming
     model: ModelRef
     request_id: str
-    def __init__(self, grasps: _Optional[_Iterable[_Union[Grasp, _Mapping]]] = ..., cloud_points: _Optional[_Union[Float32Array, _Mapping]] = ..., coefficients: _Optional[_Union[Float32Array, _Mapping]] = ..., point_quality: _Optional[_Union[Float32Array, _Mapping]] = ..., table: _Optional[_Union[Table, _Mapping]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., server_timing: _Optional[_Union[ServerTiming, _Mapping]] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ..., request_id: _Optional[str] = ...) -> None: ...
+    funnel: Funnel
+    def __init__(self, grasps: _Optional[_Iterable[_Union[Grasp, _Mapping]]] = ..., cloud_points: _Optional[_Union[Float32Array, _Mapping]] = ..., coefficients: _Optional[_Union[Float32Array, _Mapping]] = ..., point_quality: _Optional[_Union[Float32Array, _Mapping]] = ..., table: _Optional[_Union[Table, _Mapping]] = ..., timing: _Optional[_Union[Timing, _Mapping]] = ..., server_timing: _Optional[_Union[ServerTiming, _Mapping]] = ..., model: _Optional[_Union[ModelRef, _Mapping]] = ..., request_id: _Optional[str] = ..., funnel: _Optional[_Union[Funnel, _Mapping]] = ...) -> None: ...
 
 class GetModelRequest(_message.Message):
     __slots__ = ()
