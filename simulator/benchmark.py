@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from orbitgrasp.model.detection import Grasps
+from orbitgrasp.model.grasp import GRIPPERS, gripper_preset
 
 from .bullet import World
 from .camera import Observation, multi_view, observe, random_view
@@ -63,7 +64,8 @@ class BenchmarkConfig:
     runs: int = 1
     seed: int = 0
     objects: str | None = None  # root of a VGN-layout folder; None: the built-in set
-    hand: str | None = None  # a hand URDF; None: <objects>/panda/hand.urdf if present, else built in
+    hand: str | None = None  # a hand URDF; None: <objects>/panda/hand.urdf if present (Panda), else built in
+    gripper: str = "panda"  # a GRIPPERS preset: the simulated hand and the planner's geometry
     objects_per_round: int = 5
     max_consecutive_failures: int = 2
     max_attempts_per_round: int = 20
@@ -80,6 +82,8 @@ class BenchmarkConfig:
             raise ValueError(f"view must be 'single' or 'multi', got {self.view!r}")
         if self.rounds < 1 or self.runs < 1:
             raise ValueError("rounds and runs must be >= 1")
+        if self.gripper not in GRIPPERS:
+            raise ValueError(f"gripper must be one of {', '.join(sorted(GRIPPERS))}, got {self.gripper!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -201,7 +205,8 @@ def run_one(
     """
     rng = np.random.default_rng([config.seed, run])
     object_set: ObjectSet = resolve(config.objects, config.scene, "test")
-    hand_urdf = resolve_hand_urdf(config.hand, config.objects)
+    spec = gripper_preset(config.gripper)
+    hand_urdf = resolve_hand_urdf(config.hand, config.objects, spec)
     objects_root = Path(config.objects) if config.objects is not None else None
     rounds: list[RoundRecord] = []
     attempts: list[AttemptRecord] = []
@@ -227,7 +232,7 @@ def run_one(
             scene = Scene(world, objects_root)
             scene.setup_table()
             scene.generate(config.scene, object_set, config.objects_per_round, rng)
-            hand = Hand(world, urdf=hand_urdf)
+            hand = Hand(world, spec, urdf=hand_urdf)
             static = {scene.table}
             placed = len(scene.object_bodies())
             removed = successes = n_attempts = failures_in_row = 0
@@ -296,7 +301,7 @@ def _worker(
     import torch
 
     torch.set_num_threads(1)
-    planner = make_planner(planner_spec, **planner_options)
+    planner = make_planner(planner_spec, gripper=gripper_preset(config.gripper), **planner_options)
     return run_one(config, planner, run, on_round=queue.put, image_dir=image_dir)
 
 
@@ -346,6 +351,7 @@ def run_benchmark(
     ``{"config": DetectionConfig(...), "num_centers": 10}`` for a model planner), write ``summary.json``, ``rounds.csv`` and
     ``grasps.csv`` (and ``config.json``) under ``out``, and return the summary.
 
+    The planner gets the geometry of ``config.gripper`` (the hand it is executed with).
     ``workers > 1`` runs runs in parallel processes (one planner each). With
     ``config.save_images``, each attempt is drawn into ``out/images/`` (with several runs,
     ``out/images/run{k:02d}/``) as ``round{r:04d}_attempt{a:02d}.png``.
@@ -366,7 +372,7 @@ def run_benchmark(
     update = next(gen) if gen is not None else (lambda r: None)
     try:
         if workers <= 1 or config.runs == 1:
-            p = make_planner(planner, **options)
+            p = make_planner(planner, gripper=gripper_preset(config.gripper), **options)
             results = [run_one(config, p, run, on_round=update, image_dir=image_dir(run)) for run in range(config.runs)]
         else:
             ctx = mp.get_context("spawn")

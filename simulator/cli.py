@@ -11,6 +11,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from orbitgrasp.model.grasp import GRIPPERS
+
 __all__ = ["benchmark_main", "benchmark_parser", "datagen_main", "datagen_parser", "prepare_main"]
 
 
@@ -37,6 +39,8 @@ def benchmark_parser() -> argparse.ArgumentParser:
     _scene_arguments(p, "test")
     p.add_argument("--rounds", type=int, default=100, help="rounds per run (default 100)")
     p.add_argument("--runs", type=int, default=1, help="independent runs (default 1; the protocol uses 5)")
+    p.add_argument("--gripper", choices=sorted(GRIPPERS), default="panda",
+                   help="the simulated hand and the geometry the planner decodes grasps for (default panda)")
     p.add_argument("--planner", default="model",
                    help="'model' (bundled weights), 'baseline', a .safetensors path, or a service URL")
     p.add_argument("--camera", choices=["orbitgrasp", "edgegrasp"], default="orbitgrasp",
@@ -104,6 +108,7 @@ def benchmark_main(argv: Sequence[str] | None = None) -> int:
         seed=args.seed,
         objects=str(args.objects) if args.objects is not None else None,
         hand=args.hand,
+        gripper=args.gripper,
         noise_std=args.noise,
         camera=args.camera,
         gui=args.gui,
@@ -116,7 +121,7 @@ def benchmark_main(argv: Sequence[str] | None = None) -> int:
     summary = run_benchmark(config, args.planner, out=args.out, workers=args.workers,
                             progress=not args.no_progress, planner_options=options)
     print(
-        f"{args.scene}/{args.view} planner={args.planner}: "
+        f"{args.scene}/{args.view} planner={args.planner} gripper={args.gripper}: "
         f"GSR {100 * summary.gsr['mean']:.1f} ± {100 * summary.gsr['std']:.1f} %, "
         f"DR {100 * summary.dr['mean']:.1f} ± {100 * summary.dr['std']:.1f} % "
         f"over {summary.rounds} rounds, {summary.attempts} attempts; "

@@ -42,6 +42,7 @@ from orbitgrasp.model.cloud import (
 )
 from orbitgrasp.model.detection import DetectionConfig, Detector, Grasps
 from orbitgrasp.model.errors import EmptyCloudError, InvalidInputError
+from orbitgrasp.model.grasp import GRIPPERS, GripperSpec
 from orbitgrasp.model.limits import (
     MAX_APPROACH_CLEARANCE,
     MAX_NUM_CENTERS,
@@ -50,7 +51,7 @@ from orbitgrasp.model.limits import (
     MIN_NUM_CENTERS,
 )
 
-from .baseline import BaselinePlanner
+from .baseline import BaselineConfig, BaselinePlanner
 from .plan_types import NOTHING_TO_PLAN, GraspPlanner, PlanResult, empty_grasps
 
 if TYPE_CHECKING:
@@ -217,6 +218,7 @@ class HttpPlanner:
         timeout: seconds per request.
         token: bearer token (default ``$ORBITGRASP_TOKEN``).
         config: detection thresholds, as for :class:`ModelPlanner`. The service exposes
+            the gripper (a :data:`~orbitgrasp.model.grasp.GRIPPERS` preset),
             ``orbit_samples``, ``min_quality``, ``top_k`` (``None`` is sent as the
             service's maximum, 1000), ``table_height`` and the collision check (off:
             ``collision=None``; on with the default thresholds but for
@@ -257,7 +259,7 @@ class HttpPlanner:
         unsupported = [
             name
             for name in ("min_angle_to_up_deg", "max_approach_angle_deg", "nms_translation",
-                         "nms_rotation_deg", "gripper")
+                         "nms_rotation_deg")
             if getattr(self.config, name) != getattr(default, name)
         ]
         collision = self.config.collision
@@ -266,6 +268,9 @@ class HttpPlanner:
             same_sweep = replace(collision, approach_clearance=default.collision.approach_clearance)
             if same_sweep != default.collision:
                 unsupported.append("collision thresholds other than approach_clearance")
+        self._gripper = _gripper_option(self.config.gripper, default.gripper)
+        if self._gripper is None and self.config.gripper != default.gripper:
+            unsupported.append("a gripper other than its presets")
         if unsupported:
             raise ValueError(f"the service does not expose {', '.join(unsupported)}")
         if not MIN_NUM_CENTERS <= num_centers <= MAX_NUM_CENTERS:
@@ -323,6 +328,7 @@ class HttpPlanner:
                 table_height=float(table_height),
                 collision_check=self.config.collision is not None,
                 approach_clearance=None if collision is None else collision.approach_clearance,
+                gripper=self._gripper,
                 return_point_quality=self.return_point_quality,
                 wire_format=self.wire_format,
             )
@@ -346,6 +352,14 @@ class HttpPlanner:
         info["model"] = dict(response.model)
         timing = {**response.timing, "request": t2 - t1, "total": time.perf_counter() - t0}
         return PlanResult(grasps, timing, info)
+
+
+def _gripper_option(gripper: GripperSpec, default: GripperSpec) -> dict[str, str] | None:
+    """The request's ``gripper`` for a preset (``None``: the default, or no preset)."""
+    if gripper == default:
+        return None
+    names = [name for name, spec in GRIPPERS.items() if spec == gripper]
+    return {"preset": names[0]} if names else None
 
 
 def _response_to_grasps(response: Any) -> Grasps:
@@ -374,7 +388,7 @@ def _match_rows(contacts: np.ndarray, cloud: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- factory
 
 
-def make_planner(spec: str, **kwargs: Any) -> GraspPlanner:
+def make_planner(spec: str, *, gripper: GripperSpec | None = None, **kwargs: Any) -> GraspPlanner:
     """A planner from a spec string; ``kwargs`` go to its constructor.
 
     - ``"model"``: :class:`ModelPlanner` with the bundled weights;
@@ -382,11 +396,20 @@ def make_planner(spec: str, **kwargs: Any) -> GraspPlanner:
     - ``"http://..."`` or ``"https://..."``: :class:`HttpPlanner` for that service;
     - a path ending in ``.safetensors``: :class:`ModelPlanner` with those weights
       (``FileNotFoundError`` if it does not exist).
+
+    ``gripper``: the hand the grasps are for, put into the planner's ``config``
+    (``ValueError`` if a given ``config`` names another non-default gripper).
     """
     if not isinstance(spec, str) or not spec.strip():
         raise ValueError(f"planner spec must be a non-empty string, got {spec!r}")
     s = spec.strip()
     low = s.lower()
+    if gripper is not None:
+        default = BaselineConfig() if low == "baseline" else DetectionConfig()
+        config = kwargs.get("config") or default
+        if config.gripper not in (default.gripper, gripper):
+            raise ValueError("the planner's config names another gripper than the one given")
+        kwargs["config"] = replace(config, gripper=gripper)
     if low == "model":
         return ModelPlanner(**kwargs)
     if low == "baseline":

@@ -52,6 +52,17 @@ def test_config_rejects_unknown_scene_and_view() -> None:
         BenchmarkConfig(scene="shelf")
     with pytest.raises(ValueError, match="view"):
         BenchmarkConfig(view="stereo")
+    with pytest.raises(ValueError, match="panda, robotiq_2f85"):
+        BenchmarkConfig(gripper="robotiq_3f")
+
+
+def test_cli_gripper_is_the_simulated_hand_and_the_planners(tmp_path: Path, capsys) -> None:
+    code = benchmark_main(["--scene", "packed", "--rounds", "1", "--seed", "3", "--planner", "baseline",
+                           "--gripper", "robotiq_2f85", "--out", str(tmp_path), "--no-progress"])
+    assert code == 0 and "gripper=robotiq_2f85" in capsys.readouterr().out
+    assert json.loads((tmp_path / "config.json").read_text())["benchmark"]["gripper"] == "robotiq_2f85"
+    rows = [r for r in csv.DictReader((tmp_path / "grasps.csv").open()) if r["outcome"] != "no_grasp"]
+    assert rows and all(float(r["width"]) == pytest.approx(0.085) for r in rows)  # the 2F-85's stroke
 
 
 def test_one_round_with_the_baseline_end_to_end_is_reproducible(tmp_path: Path) -> None:

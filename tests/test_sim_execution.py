@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from orbitgrasp.model.grasp import PANDA
+from orbitgrasp.model.grasp import GRIPPERS, PANDA, ROBOTIQ_2F85, GripperSpec
 from orbitgrasp.simulator.bullet import World, pose
 from orbitgrasp.simulator.execution import GraspOutcome, execute_grasp
-from orbitgrasp.simulator.hand import HAND_HOME, Hand
+from orbitgrasp.simulator.hand import HAND_HOME, Hand, box_hand_urdf_text, resolve_hand_urdf
 
 TABLE_Z = 0.05
 BOX = (0.05, 0.05, 0.08)  # x, y, z extents (m)
@@ -43,38 +44,42 @@ def _table_urdf(folder: Path) -> Path:
     return path
 
 
-@pytest.fixture(params=["builtin", "shared"])
-def hand_urdf(request: pytest.FixtureRequest) -> Path | None:
+@pytest.fixture(params=["builtin", "shared", "robotiq_2f85"])
+def hand_setup(request: pytest.FixtureRequest) -> tuple[Path | None, GripperSpec]:
     if request.param == "builtin":
-        return None
+        return None, PANDA
+    if request.param in GRIPPERS:
+        return None, GRIPPERS[request.param]  # the hand of boxes built from the spec
     path = request.getfixturevalue("shared_objects") / "panda" / "hand.urdf"
     if not path.exists():
         pytest.skip("no Panda hand in the shared objects")
-    return path
+    return path, PANDA
 
 
 @pytest.fixture()
-def scene(tmp_path: Path, hand_urdf: Path | None):
+def scene(tmp_path: Path, hand_setup: tuple[Path | None, GripperSpec]):
+    hand_urdf, spec = hand_setup
     world = World()
     table = world.load_urdf(_table_urdf(tmp_path), pose((0.15, 0.15, TABLE_Z)), fixed=True)
     box = world.load_urdf(_box_urdf(tmp_path, BOX), pose((0.15, 0.15, TABLE_Z + BOX[2] / 2 + 0.0005)))
     world.set_dynamics(box, mass=0.5, lateralFriction=1.0)
     world.step(60)
-    hand = Hand(world, urdf=hand_urdf)
+    hand = Hand(world, spec, urdf=hand_urdf)
     yield world, hand, table, box
     world.close()
 
 
-def test_tcp_sits_one_centimetre_behind_the_fingertips(scene) -> None:
+def test_tcp_sits_tip_ahead_of_tcp_behind_the_fingertips(scene) -> None:
     world, hand, _, _ = scene
+    spec = hand.spec
     t = pose((0.5, 0.5, 0.5), TOP_DOWN)
     hand.teleport(t)
     np.testing.assert_allclose(hand.tcp_pose(), t, atol=1e-9)
     lowest = min(world.aabb(hand.body, j)[0][2] for j in hand.joints)
     # Top-down: the fingertips are the lowest points, tip_ahead_of_tcp below the TCP
     # (AABBs carry PyBullet's collision margin, up to ~4 mm for meshes).
-    assert 0.5 - PANDA.tip_ahead_of_tcp - 5e-3 <= lowest <= 0.5 - PANDA.tip_ahead_of_tcp + 1e-3
-    assert hand.opening() == pytest.approx(PANDA.max_opening, abs=1e-9)
+    assert 0.5 - spec.tip_ahead_of_tcp - 5e-3 <= lowest <= 0.5 - spec.tip_ahead_of_tcp + 1e-3
+    assert hand.opening() == pytest.approx(spec.max_opening, abs=1e-9)
 
 
 def test_top_down_grasp_on_a_lone_box_succeeds_and_removes_it(scene) -> None:
@@ -89,7 +94,9 @@ def test_top_down_grasp_on_a_lone_box_succeeds_and_removes_it(scene) -> None:
 
 def test_side_grasp_lifts_the_box(scene) -> None:
     world, hand, table, box = scene
-    t = pose((0.15, 0.15, TABLE_Z + BOX[2] / 2), SIDE_PLUS_X)
+    # High enough for the hand body (its x extent is vertical here) to clear the table.
+    height = max(BOX[2] / 2, hand.spec.palm_size[0] / 2 + 0.005)
+    t = pose((0.15, 0.15, TABLE_Z + height), SIDE_PLUS_X)
     result = execute_grasp(world, hand, t, static_bodies={table}, remove_held=False)
     assert result.success and result.body == box
 
@@ -126,3 +133,32 @@ def test_execution_is_deterministic(tmp_path: Path) -> None:
             return res.outcome.value, res.opening + float(box in world.bodies())
 
     assert run() == run()
+
+
+def test_box_hand_has_the_specs_geometry() -> None:
+    with World() as world:
+        hand = Hand(world, ROBOTIQ_2F85)
+        t = pose((0.5, 0.5, 0.5), TOP_DOWN)
+        hand.teleport(t)
+        spec, eps = ROBOTIQ_2F85, 1e-6
+        tip_z = 0.5 - spec.tip_ahead_of_tcp
+        palm_lo, palm_hi = world.aabb(hand.body)
+        flange_z = 0.5 + spec.tcp_to_hand_origin
+        # Top-down: the body spans the flange to palm_size[2] below it; y is the closing axis (-y of the world).
+        np.testing.assert_allclose(palm_hi - palm_lo, np.array(spec.palm_size), atol=eps)
+        assert palm_hi[2] == pytest.approx(flange_z, abs=eps)
+        inner = []
+        for j in hand.joints:
+            lo, hi = world.aabb(hand.body, j)
+            assert lo[2] == pytest.approx(tip_z, abs=eps)
+            assert hi[0] - lo[0] == pytest.approx(spec.finger_box[0], abs=eps)
+            assert hi[1] - lo[1] == pytest.approx(spec.finger_box[1], abs=eps)
+            inner.append(lo[1] if lo[1] > 0.5 else hi[1])
+        assert abs(inner[0] - inner[1]) == pytest.approx(spec.max_opening, abs=eps)
+
+
+def test_the_panda_folder_hand_is_only_for_the_panda(shared_objects: Path) -> None:
+    assert resolve_hand_urdf(None, shared_objects, ROBOTIQ_2F85) is None
+    assert resolve_hand_urdf("builtin", shared_objects, PANDA) is None
+    with pytest.raises(ValueError, match="ahead of the body"):
+        box_hand_urdf_text(replace(ROBOTIQ_2F85, palm_size=(0.08, 0.14, 0.2)))

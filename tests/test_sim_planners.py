@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import httpx
 import numpy as np
@@ -12,7 +13,7 @@ import torch
 from orbitgrasp.model.cloud import PreprocessConfig
 from orbitgrasp.model.collision import CollisionConfig
 from orbitgrasp.model.detection import Candidates, DetectionConfig, cloud_collision_filter
-from orbitgrasp.model.grasp import PANDA
+from orbitgrasp.model.grasp import PANDA, ROBOTIQ_2F85
 from orbitgrasp.model.orbit import table_backoff
 from orbitgrasp.model.synthetic import synthetic_depth_scene
 from orbitgrasp.simulator.baseline import BaselineConfig, BaselinePlanner, score_candidates
@@ -284,6 +285,39 @@ def test_make_planner_parses_specs(tmp_path):
             make_planner(bad)
 
 
+def _recording_client(sent: list[httpx.Request]) -> OrbitGraspClient:
+    """A client whose service answers "no grasps" and keeps every request in ``sent``."""
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        sent.append(request)
+        return httpx.Response(200, json={"grasps": [], "model": {"name": "m"}, "request_id": "r"})
+
+    return OrbitGraspClient(base_url="http://test", transport=httpx.MockTransport(handler))
+
+
+def test_make_planner_passes_the_gripper_to_every_planner():
+    assert make_planner("baseline", gripper=ROBOTIQ_2F85).config.gripper == ROBOTIQ_2F85
+    model = make_planner("model", gripper=ROBOTIQ_2F85, config=DetectionConfig(min_quality=0.7))
+    assert model.config.gripper == ROBOTIQ_2F85 and model.config.min_quality == 0.7
+    with make_planner("http://127.0.0.1:9", gripper=ROBOTIQ_2F85) as http:
+        assert http.config.gripper == ROBOTIQ_2F85
+    with pytest.raises(ValueError, match="another gripper"):
+        make_planner("model", gripper=PANDA, config=DetectionConfig(gripper=ROBOTIQ_2F85))
+    with pytest.raises(ValueError, match="a gripper other than its presets"):
+        HttpPlanner("http://127.0.0.1:9", config=DetectionConfig(gripper=replace(PANDA, max_opening=0.1)))
+
+
+def test_http_planner_sends_the_gripper_preset():
+    sent: list[httpx.Request] = []
+    points, _ = box_scene()
+    for gripper in (ROBOTIQ_2F85, PANDA):
+        client = _recording_client(sent)
+        with HttpPlanner("http://test", config=DetectionConfig(gripper=gripper), client=client) as planner:
+            planner.plan(points, CAMERA, table_height=TABLE)
+    queries = [dict(r.url.params) for r in sent]
+    assert queries[0]["gripper_preset"] == "robotiq_2f85" and "gripper_preset" not in queries[1]
+
+
 def test_make_planner_loads_a_weights_file(tmp_path):
     from orbitgrasp.model.weights_io import save_weights
 
@@ -316,15 +350,10 @@ def test_http_planner_refuses_options_the_service_lacks():
 
 
 def test_http_planner_sends_the_approach_clearance():
-    sent = []
-
-    def handler(request: httpx.Request) -> httpx.Response:
-        sent.append(request)
-        return httpx.Response(200, json={"grasps": [], "model": {"name": "m"}, "request_id": "r"})
-
+    sent: list[httpx.Request] = []
     points, _ = box_scene()
     for collision in (CollisionConfig(approach_clearance=0.1), CollisionConfig(), None):
-        client = OrbitGraspClient(base_url="http://test", transport=httpx.MockTransport(handler))
+        client = _recording_client(sent)
         with HttpPlanner("http://test", config=DetectionConfig(collision=collision), client=client) as planner:
             assert len(planner.plan(points, CAMERA, table_height=TABLE).grasps) == 0
     queries = [dict(r.url.params) for r in sent]
