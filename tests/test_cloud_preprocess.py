@@ -347,3 +347,16 @@ def test_synthetic_scene_outliers_far_from_surfaces_are_removed():
     )
     removed = cloud.stats.input - cloud.stats.radius
     assert 0.7 * scene.is_outlier.sum() < removed <= scene.is_outlier.sum()
+
+
+def test_searches_break_exact_ties_by_at_most_a_nanometre():
+    """Exact duplicates made k-d tree searches quadratic; the searched coordinates carry a
+    fixed sub-nanometre jitter: distinct, deterministic, and the filters' counts unchanged."""
+    from orbitgrasp.model.cloud._preprocess import _TIE_BREAK, _search_coordinates
+
+    pts = np.zeros((1000, 3), np.float32)
+    a, b = _search_coordinates(pts), _search_coordinates(pts)
+    assert np.array_equal(a, b) and np.abs(a).max() <= _TIE_BREAK
+    assert len(np.unique(a, axis=0)) == len(a)
+    cloud = preprocess(np.zeros((20000, 3), np.float32))  # all one point: one voxel
+    assert cloud.points.shape == (1, 3) and np.allclose(cloud.points, 0.0, atol=1e-6)

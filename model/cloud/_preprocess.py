@@ -240,6 +240,19 @@ def _query(tree: cKDTree, points: np.ndarray, k: int) -> tuple[np.ndarray, np.nd
     return d, i
 
 
+#: Largest offset (metres) of the fixed jitter the k-d tree searches run on. A k-d tree
+#: cannot split exact duplicates, and a cloud of many identical points made its searches
+#: quadratic (50k copies of one point: 9 s; the 300k a request may send: minutes); a
+#: nanometre breaks the ties without changing any distance that matters.
+_TIE_BREAK = 1e-9
+
+
+def _search_coordinates(points: np.ndarray) -> np.ndarray:
+    """``points`` as float64 plus a fixed (seeded) jitter of at most :data:`_TIE_BREAK`."""
+    rng = np.random.default_rng(0x5EED)
+    return points.astype(np.float64) + rng.uniform(-_TIE_BREAK, _TIE_BREAK, size=points.shape)
+
+
 class _Knn:
     """The ``k`` nearest neighbours (the point itself included) of every point of a cloud.
 
@@ -256,28 +269,32 @@ class _Knn:
         k: int,
         dist: np.ndarray | None = None,
         index: np.ndarray | None = None,
+        search: np.ndarray | None = None,
     ) -> None:
         self.points = points
         self.k = min(k, points.shape[0])
+        #: the coordinates searched: ``points`` with ties broken (:func:`_search_coordinates`)
+        self.search = _search_coordinates(points) if search is None else search
         if dist is None or index is None:
-            dist, index = _query(cKDTree(points), points, self.k)
+            dist, index = _query(cKDTree(self.search), self.search, self.k)
         self.dist, self.index = dist, index
 
     def subset(self, keep: np.ndarray) -> _Knn:
         pts = self.points[keep]
         if keep.all():
             return self
+        search = self.search[keep]
         if pts.shape[0] < self.k:
-            return _Knn(pts, self.k)
+            return _Knn(pts, self.k, search=search)
         new_id = np.cumsum(keep) - 1
         new_id[~keep] = -1
         index = new_id[self.index[keep]]
         dist = self.dist[keep]
         stale = np.flatnonzero((index < 0).any(axis=1))
         if stale.size:
-            d, i = _query(cKDTree(pts), pts[stale], self.k)
+            d, i = _query(cKDTree(search), search[stale], self.k)
             dist[stale], index[stale] = d, i
-        return _Knn(pts, self.k, dist, index)
+        return _Knn(pts, self.k, dist, index, search)
 
 
 # --------------------------------------------------------------------------- stages
