@@ -229,3 +229,23 @@ def test_the_benchmark_s_http_planner_sends_float32_bodies():
     assert request.headers["content-type"] == "application/octet-stream"
     assert request.url.params["num_centers"] == "2" and request.url.params["table_height"] == "0.05"
     assert len(request.content) % 12 == 0 and 0 < len(request.content) // 12 <= len(points)  # cropped
+
+
+def test_cli_takes_a_negative_camera_and_ignores_unoriented_normals(server_url, tmp_path):
+    exe = Path(sys.executable).parent / "orbitgrasp-client"
+    points, _ = _synthetic_box()
+    camera = np.array([-0.24, 0.48, 0.32])
+    away = points - camera
+    away /= np.linalg.norm(away, axis=1, keepdims=True)  # every normal points away from the camera
+    ply = tmp_path / "flipped.ply"
+    header = (f"ply\nformat ascii 1.0\nelement vertex {len(points)}\nproperty float x\nproperty float y\n"
+              "property float z\nproperty float nx\nproperty float ny\nproperty float nz\nend_header\n")
+    ply.write_text(header + "\n".join(" ".join(f"{v:.6f}" for v in row) for row in np.hstack([points, away])))
+    command = [str(exe), "--url", server_url, "detect", str(ply), "--top", "3", "--num-centers", "2",
+               "--camera", "-0.24,0.48,0.32"]
+    given = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert given.returncode == 0, given.stderr
+    assert "point away from the camera" in given.stderr and "--ignore-normals" in given.stderr
+    ignored = subprocess.run([*command, "--ignore-normals"], capture_output=True, text=True, timeout=300)
+    assert ignored.returncode == 0 and ignored.stderr == "", ignored.stderr
+    assert "quality" in ignored.stdout.splitlines()[1]

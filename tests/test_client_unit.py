@@ -432,3 +432,110 @@ def test_the_async_client_maps_connection_failures():
 
     with pytest.raises(APIConnectionError, match="cannot reach"):
         asyncio.run(main())
+
+
+# --------------------------------------------------------------------------- defaults, clouds, answers
+
+
+def test_the_default_timeout_covers_a_full_frame_and_travels_as_x_request_timeout():
+    from orbitgrasp_client._constants import DEFAULT_TIMEOUT_S
+
+    assert DEFAULT_TIMEOUT_S >= 120.0
+    seen = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append((request.headers.get("x-request-timeout"), request.extensions["timeout"]["read"]))
+        return httpx.Response(200, json=ANSWER)
+
+    with OrbitGraspClient(base_url="http://test", transport=httpx.MockTransport(handler)) as c:
+        c.detect(cloud(5))
+        c.detect(cloud(5), timeout=2.5)
+        c.detect(cloud(5), timeout=httpx.Timeout(5.0, read=42.0))
+        c.detect(cloud(5), timeout=httpx.Timeout(None))
+    assert seen == [("120", 120.0), ("2.5", 2.5), ("42", 42.0), (None, None)]
+
+
+class FakeOpen3dCloud:
+    """What an ``open3d.geometry.PointCloud`` offers: ``.points``, ``.normals`` (sequences
+    of 3-vectors that ``np.asarray`` converts) and ``has_normals()``."""
+
+    def __init__(self, points, normals=None):
+        self.points = [tuple(p) for p in points]
+        self.normals = [] if normals is None else [tuple(n) for n in normals]
+
+    def has_normals(self) -> bool:
+        return len(self.normals) > 0
+
+
+def test_point_cloud_objects_are_accepted_with_their_normals():
+    bodies = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        bodies.append(json.loads(request.content))
+        return httpx.Response(200, json=ANSWER)
+
+    pts = cloud(5).astype(np.float64)
+    up = np.tile([0.0, 0.0, 1.0], (5, 1))
+    with OrbitGraspClient(base_url="http://test", transport=httpx.MockTransport(handler)) as c:
+        c.detect(FakeOpen3dCloud(pts))
+        c.detect(FakeOpen3dCloud(pts, up))
+        c.detect(FakeOpen3dCloud(pts, up), normals=-up)  # an explicit argument wins
+    assert np.allclose(bodies[0]["points"], pts) and "normals" not in bodies[0]
+    assert np.allclose(bodies[1]["normals"], up)
+    assert np.allclose(bodies[2]["normals"], -up)
+
+
+def test_normals_pointing_away_from_the_camera_are_reported():
+    handler, _ = scripted(*[httpx.Response(200, json=ANSWER)] * 3)
+    pts = cloud(50).astype(np.float64)
+    up = np.tile([0.0, 0.0, 1.0], (50, 1))
+    with OrbitGraspClient(base_url="http://test", transport=httpx.MockTransport(handler)) as c:
+        with pytest.warns(UserWarning, match="point away from the camera"):
+            out = c.detect(pts, normals=-up, camera_position=(0.1, 0.1, 1.0))
+        assert len(out.warnings) == 1 and "100%" in out.warnings[0]
+        import warnings
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            assert c.detect(pts, normals=up, camera_position=(0.1, 0.1, 1.0)).warnings == ()
+            assert c.detect(pts, normals=-up).warnings == ()  # no camera: nothing to compare
+
+
+def test_an_empty_answer_says_why_and_grasps_carry_the_object_width():
+    from orbitgrasp_client import DetectResponse
+
+    funnel = {"input_points": 3000, "points": 2800, "candidates": 3600, "approach": 1200, "table": 1100,
+              "target": 1100, "quality": 0, "collision": 0, "grasps": 0, "nms": 0, "returned": 0}
+    empty = DetectResponse.model_validate({**ANSWER, "grasps": [], "funnel": funnel})
+    reason = empty.why_empty()
+    assert "min_quality" in reason and "quality 0" in reason and "points 2800" in reason
+    assert empty.funnel.empty_stage() == "quality"
+    full = DetectResponse.model_validate({**ANSWER, "grasps": [{**GRASP, "object_width": 0.041}], "funnel": funnel})
+    assert full.why_empty() is None and full.grasps[0].object_width == 0.041
+    old = DetectResponse.model_validate({**ANSWER, "grasps": []})  # a service without the funnel
+    assert old.funnel is None and "no grasps" in old.why_empty()
+    assert DetectResponse.model_validate(ANSWER).grasps[0].object_width is None
+
+
+def test_the_cli_reads_negative_vectors_and_a_workspace(tmp_path, monkeypatch, capsys):
+    from orbitgrasp_client import cli
+
+    np.save(tmp_path / "c.npy", cloud(20))
+    sent = []
+
+    def fake_detect(self, points, **kwargs):
+        sent.append(kwargs)
+        from orbitgrasp_client import DetectResponse
+
+        return DetectResponse.model_validate(ANSWER)
+
+    monkeypatch.setattr(OrbitGraspClient, "detect", fake_detect)
+    argv = ["--url", "http://test", "detect", str(tmp_path / "c.npy"), "--camera", "-0.24,0.48,0.32",
+            "--workspace", "-0.3,-0.3,0,0.3,0.3,0.4"]
+    assert cli.main(argv) == 0, capsys.readouterr()
+    assert sent[0]["camera_position"] == (-0.24, 0.48, 0.32)
+    assert sent[0]["workspace"] == {"lower": (-0.3, -0.3, 0.0), "upper": (0.3, 0.3, 0.4)}
+    assert cli.main([*argv[:4], "--camera=-0.24,0.48,0.32"]) == 0
+    assert sent[1]["camera_position"] == (-0.24, 0.48, 0.32)
+    with pytest.raises(SystemExit):
+        cli.main([*argv[:4], "--workspace", "0,0,0,-1,1,1"])  # lower above upper

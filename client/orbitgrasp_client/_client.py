@@ -9,20 +9,23 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import os
+import warnings
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import httpx
 
-from ._constants import DEFAULT_BASE_URL, DEFAULT_TIMEOUT_S, ENV_BASE_URL, ENV_TOKEN
+from ._constants import DEFAULT_BASE_URL, DEFAULT_TIMEOUT_S, ENV_BASE_URL, ENV_TOKEN, TIMEOUT_HEADER
 from ._retry import RetryPolicy
 from ._types import DetectResponse
 from ._wire import (
     DETECT_PATH,
     DetectOptions,
     WireFormat,
+    cloud_arrays,
     connection_error,
     detect_body,
+    normals_facing_away,
     parse_detect,
     parse_json,
     resolve_wire_format,
@@ -31,10 +34,37 @@ from ._wire import (
 if TYPE_CHECKING:
     from typing_extensions import Self, Unpack
 
-__all__ = ["AsyncOrbitGraspClient", "OrbitGraspClient"]
+__all__ = ["AsyncOrbitGraspClient", "NormalsWarning", "OrbitGraspClient"]
 
 _NO_RETRY = RetryPolicy(max_retries=0)
 Timeout = float | httpx.Timeout | None
+
+#: Given normals are called unoriented when more than this fraction points away from the camera.
+NORMALS_AWAY_LIMIT = 0.5
+
+
+class NormalsWarning(UserWarning):
+    """Given normals disagree with the camera position (most point away from it)."""
+
+
+def read_timeout(timeout: Timeout) -> float | None:
+    """Seconds the client waits for an answer (the read timeout), or ``None`` for no limit."""
+    if isinstance(timeout, httpx.Timeout):
+        return timeout.read
+    return None if timeout is None else float(timeout)
+
+
+def _normals_notes(points: Any, normals: Any, options: Mapping[str, Any]) -> tuple[str, ...]:
+    camera = options.get("camera_position")
+    away = normals_facing_away(points, normals, camera)
+    if away is None or away <= NORMALS_AWAY_LIMIT:
+        return ()
+    cam = ", ".join(f"{float(v):g}" for v in camera)
+    return (
+        f"{away:.0%} of the given normals point away from the camera at ({cam}): they look unoriented or "
+        "inward, which costs grasps; orient them towards the camera, or leave them out so that the service "
+        "estimates them (orbitgrasp-client detect --ignore-normals)",
+    )
 
 
 class _BaseClient:
@@ -99,12 +129,30 @@ class _BaseClient:
     def _detect_request(
         self, points: Any, normals: Any, wire_format: str | None, timeout: Timeout,
         options: Mapping[str, Any],
-    ) -> httpx.Request:
+    ) -> tuple[httpx.Request, tuple[str, ...]]:
+        """The request, and the notes for the answer (also issued as :class:`NormalsWarning`).
+
+        ``X-Request-Timeout`` carries the read timeout, so the service stops working on a
+        request once its client has given up on it.
+        """
+        points, normals = cloud_arrays(points, normals)
         body = detect_body(points, normals, options, wire_format or self.wire_format)
-        return self._build(
-            "POST", DETECT_PATH, timeout=timeout, content=body.content, headers=body.headers,
-            params=body.params,
+        notes = _normals_notes(points, normals, options)
+        for note in notes:
+            warnings.warn(note, NormalsWarning, stacklevel=3)
+        headers = dict(body.headers)
+        seconds = read_timeout(self.timeout if timeout is None else timeout)
+        if seconds is not None:
+            headers[TIMEOUT_HEADER] = f"{seconds:g}"
+        request = self._build(
+            "POST", DETECT_PATH, timeout=timeout, content=body.content, headers=headers, params=body.params,
         )
+        return request, notes
+
+    @staticmethod
+    def _detect_answer(response: httpx.Response, notes: tuple[str, ...]) -> DetectResponse:
+        out = parse_detect(response)
+        return out.model_copy(update={"warnings": notes}) if notes else out
 
     @staticmethod
     def _final(request: httpx.Request, outcome: httpx.Response | Exception) -> httpx.Response:
@@ -120,7 +168,9 @@ class OrbitGraspClient(_BaseClient):
     Args (keyword-only):
         base_url: service root; default ``$ORBITGRASP_URL`` or ``http://127.0.0.1:8000``.
         token: bearer token; default ``$ORBITGRASP_TOKEN`` (none if unset).
-        timeout: seconds per request (float or :class:`httpx.Timeout`); default 30.
+        timeout: seconds per request (float or :class:`httpx.Timeout`); default 120, enough
+            for a full 640 x 480 frame on a CPU. Detections send the read timeout as
+            ``X-Request-Timeout``, so the service gives up when the client does.
         max_retries: retries after the first try on connect errors and 503 (default 2;
             0 disables). What is retried and how long it waits: :mod:`orbitgrasp_client._retry`.
         retry_policy: a full :class:`RetryPolicy` (backoff, jitter, sleep function).
@@ -187,9 +237,13 @@ class OrbitGraspClient(_BaseClient):
         """``POST /v1/grasps``: ranked grasps for one point cloud.
 
         Args:
-            points: ``(N, 3)`` points in a z-up frame (robot base or world), metres.
+            points: ``(N, 3)`` points in a z-up frame (robot base or world), metres, or
+                a point-cloud object with ``.points`` (and ``.normals``), such as an
+                ``open3d.geometry.PointCloud`` or :class:`orbitgrasp_client.io.PointCloud`.
             normals: optional ``(N, 3)`` outward unit normals; estimated by the service
-                when absent.
+                when absent. With ``camera_position``, normals mostly pointing away from
+                the camera are reported (:class:`NormalsWarning`, ``warnings`` of the
+                answer).
             wire_format: ``"auto"``, ``"binary"`` or ``"json"`` for this call (default: the
                 client's). Either format gives the same grasps (see :mod:`._wire`).
             timeout: seconds for this request (default: the client's timeout).
@@ -200,7 +254,8 @@ class OrbitGraspClient(_BaseClient):
                 answers 422 naming it.
 
         Returns:
-            :class:`DetectResponse`, grasps best first, in the frame of ``points``.
+            :class:`DetectResponse`, grasps best first, in the frame of ``points``; when
+            there are none, :meth:`DetectResponse.why_empty` says which stage left nothing.
 
         Retried on connect errors and 503 (``POST /v1/grasps`` has no side effect, so a
         repeat is harmless). NaN or infinite values are sent as they are; the service
@@ -212,7 +267,8 @@ class OrbitGraspClient(_BaseClient):
             APIStatusError: any other error status.
             APIConnectionError, APITimeoutError: no answer.
         """
-        return parse_detect(self._send(self._detect_request(points, normals, wire_format, timeout, options)))
+        request, notes = self._detect_request(points, normals, wire_format, timeout, options)
+        return self._detect_answer(self._send(request), notes)
 
 
 class AsyncOrbitGraspClient(_BaseClient):
@@ -272,5 +328,5 @@ class AsyncOrbitGraspClient(_BaseClient):
         **options: Unpack[DetectOptions],
     ) -> DetectResponse:
         """As :meth:`OrbitGraspClient.detect`."""
-        request = self._detect_request(points, normals, wire_format, timeout, options)
-        return parse_detect(await self._send(request))
+        request, notes = self._detect_request(points, normals, wire_format, timeout, options)
+        return self._detect_answer(await self._send(request), notes)

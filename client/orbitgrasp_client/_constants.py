@@ -1,8 +1,11 @@
 """Every default of the client, in one place."""
 
 DEFAULT_BASE_URL = "http://127.0.0.1:8000"
-#: Seconds per request (connect, send, wait for the answer): a detection on a CPU takes ~1 s.
-DEFAULT_TIMEOUT_S = 30.0
+#: Seconds per request (connect, send, wait for the answer). A detection of a 20k-point cloud
+#: takes about 1 s on a CPU; a whole 640 x 480 frame (up to 300k points) takes much longer.
+DEFAULT_TIMEOUT_S = 120.0
+#: Header that tells the service how long the client waits (it stops working after that).
+TIMEOUT_HEADER = "X-Request-Timeout"
 ENV_BASE_URL = "ORBITGRASP_URL"
 ENV_TOKEN = "ORBITGRASP_TOKEN"
 

@@ -16,7 +16,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["DetectResponse", "Float32Array", "Grasp"]
+__all__ = ["DetectResponse", "Float32Array", "Funnel", "Grasp"]
 
 Vec3 = tuple[float, float, float]
 
@@ -29,7 +29,12 @@ class Grasp(BaseModel):
     pose: list[list[float]] = Field(..., description="4 x 4 T_world_grasp, row-major")
     position: Vec3 = Field(..., description="tool centre point, metres")
     quaternion_xyzw: tuple[float, float, float, float]
-    width: float = Field(..., description="opening to pre-shape the hand to, metres")
+    width: float = Field(..., description="opening to pre-shape the hand to (the gripper's maximum), metres")
+    object_width: float | None = Field(
+        None,
+        description="extent along the closing axis (hand y) of the observed points between the open finger "
+        "pads, metres; a lower bound where one side of the object is seen; None when no point lies there",
+    )
     quality: float = Field(..., description="predicted success probability")
     contact: Vec3 = Field(..., description="the point the near finger rests by")
     normal: Vec3 = Field(..., description="outward surface normal at the contact (= hand y)")
@@ -63,6 +68,56 @@ class Float32Array(BaseModel):
         return raw.reshape(self.shape).astype(np.float64)
 
 
+#: Why each stage of :class:`Funnel` can leave nothing, and what to try.
+_EMPTY_STAGE_REASONS: dict[str, str] = {
+    "points": "preprocessing removed every point (the workspace crop or the outlier filters): check "
+    "`workspace` and that the cloud is in metres",
+    "candidates": "no point was predicted for: no neighbourhood lay above the table; check `table_height` "
+    "and that the cloud's frame is z-up (robot base or world), not the camera's",
+    "approach": "every approach direction was filtered out (upwards, or beyond `max_approach_angle_deg`): "
+    "check that the frame is z-up and the normals point out of the objects (pass `camera_position`)",
+    "table": "every grasp's fingers reach below the table: check `table_height` and the frame (z-up, metres)",
+    "target": "no grasp candidate lies on the target: check the target box or indices",
+    "quality": "no orientation was predicted at or above `min_quality`: lower `min_quality`, pass "
+    "`camera_position` (estimated normals point towards it), check the units (metres)",
+    "collision": "every grasp's hand, swept over the approach, meets the cloud or the table: lower "
+    "`approach_clearance`, check `table_height`, or pass `collision_check=False` to see them",
+    "grasps": "no point kept a grasp at or above `min_quality`",
+    "nms": "non-maximum suppression left nothing",
+    "returned": "`top_k` returned nothing",
+}
+
+
+class Funnel(BaseModel):
+    """How much of the cloud survived each stage of the service's pipeline.
+
+    Up to ``collision`` the counts are candidate orientations (``orbit_samples`` per
+    point predicted for), from ``grasps`` on they are grasps. The first zero names the
+    stage that left an answer empty (:meth:`empty_stage`, :meth:`DetectResponse.why_empty`).
+    """
+
+    model_config = ConfigDict(frozen=True)
+
+    input_points: int = Field(0, description="points received")
+    points: int = Field(0, description="after preprocessing (workspace crop, outliers, voxel grid)")
+    candidates: int = Field(0, description="orbit orientations of the points predicted for")
+    approach: int = Field(0, description="... whose approach passes the direction filters")
+    table: int = Field(0, description="... whose fingers clear the table")
+    target: int = Field(0, description="... on the target (all without one)")
+    quality: int = Field(0, description="... at or above min_quality")
+    collision: int = Field(0, description="... whose swept hand is collision free")
+    grasps: int = Field(0, description="points left with a grasp")
+    nms: int = Field(0, description="grasps after non-maximum suppression")
+    returned: int = Field(0, description="grasps returned (top_k)")
+
+    def empty_stage(self) -> str | None:
+        """The first stage that left nothing, or ``None``."""
+        return next((name for name, n in self if n == 0), None)
+
+    def __str__(self) -> str:
+        return " -> ".join(f"{name} {n}" for name, n in self)
+
+
 def _rows_or_nan(rows: list[list[float] | None]) -> np.ndarray:
     """Rows with ``None`` (no prediction) as NaN rows; ``(M, K)`` float64."""
     k = next((len(r) for r in rows if r is not None), 0)
@@ -90,6 +145,10 @@ class DetectResponse(BaseModel):
             was merged into.
         model: name, version and ``trained`` flag of the model that answered.
         request_id: the service's id of the request.
+        funnel: counts after each stage of the pipeline (:class:`Funnel`); ``None`` from
+            a service that does not send them. :meth:`why_empty` reads it.
+        warnings: what the client noticed about the request (e.g. given normals that
+            point away from the camera); also issued with :func:`warnings.warn`.
     """
 
     model_config = ConfigDict(frozen=True, protected_namespaces=())
@@ -103,6 +162,23 @@ class DetectResponse(BaseModel):
     server_timing: dict[str, float] = Field(default_factory=dict)
     model: dict[str, Any] = Field(default_factory=dict)
     request_id: str | None = None
+    funnel: Funnel | None = None
+    warnings: tuple[str, ...] = ()
+
+    def why_empty(self) -> str | None:
+        """Why there are no grasps, from the funnel, with what to try; ``None`` when there are some.
+
+        Example: ``"no grasps: no orientation was predicted at or above `min_quality`: ...
+        (input_points 2000 -> points 1890 -> candidates 3600 -> ... -> quality 0 -> ...)"``.
+        """
+        if self.grasps:
+            return None
+        if self.funnel is None:
+            return "no grasps (the service sent no stage counts)"
+        stage = self.funnel.empty_stage()
+        reason = _EMPTY_STAGE_REASONS.get(stage or "", "every stage kept something, yet nothing was returned")
+        notes = "".join(f"; note: {w}" for w in self.warnings)
+        return f"no grasps: {reason} ({self.funnel}){notes}"
 
     def pose_matrices(self) -> np.ndarray:
         """``(G, 4, 4)`` float64 poses, best first."""

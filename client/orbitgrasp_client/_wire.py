@@ -46,8 +46,10 @@ __all__ = [
     "Body",
     "DetectOptions",
     "WireFormat",
+    "cloud_arrays",
     "connection_error",
     "detect_body",
+    "normals_facing_away",
     "parse_detect",
     "parse_json",
     "query_parameters",
@@ -129,6 +131,45 @@ def _cloud_array(values: Any, name: str, rows: int | None = None) -> np.ndarray:
     if arr.dtype.kind not in "fiu":
         raise ValueError(f"{name} must be numbers, got dtype {arr.dtype}")
     return arr
+
+
+def cloud_arrays(points: Any, normals: Any = None) -> tuple[Any, Any]:
+    """``(points, normals)`` of an array or of a point-cloud object.
+
+    An object with a ``.points`` attribute (an ``open3d.geometry.PointCloud``, whose
+    ``.points`` is a ``Vector3dVector``; :class:`orbitgrasp_client.io.PointCloud`) gives
+    ``np.asarray(obj.points)``, and its normals when ``normals`` is ``None`` and it has
+    some (``has_normals()`` where it has that method, else a non-empty ``.normals``).
+    Anything else is returned as it is.
+    """
+    if isinstance(points, np.ndarray) or not hasattr(points, "points"):
+        return points, normals
+    cloud = points
+    arr = np.asarray(cloud.points, dtype=np.float64)
+    if normals is None:
+        has = getattr(cloud, "has_normals", None)
+        given = getattr(cloud, "normals", None)
+        if (has() if callable(has) else given is not None) and given is not None:
+            candidate = np.asarray(given, dtype=np.float64)
+            normals = candidate if candidate.size else None
+    return arr, normals
+
+
+def normals_facing_away(points: Any, normals: Any, camera_position: Any) -> float | None:
+    """The fraction of ``normals`` ``(N, 3)`` pointing away from a camera at ``camera_position``.
+
+    A normal at ``p`` points away when ``n . (camera - p) < 0``. A single view sees the
+    outside of surfaces, so outward normals face the camera; a fraction above one half
+    means unoriented or inward normals. ``None`` when there is nothing to compare.
+    """
+    if normals is None or camera_position is None:
+        return None
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    nrm = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    cam = np.asarray(camera_position, dtype=np.float64).reshape(3)
+    dots = np.einsum("ij,ij->i", nrm, cam - pts)
+    dots = dots[np.isfinite(dots) & (dots != 0.0)]
+    return float(np.mean(dots < 0.0)) if dots.size else None
 
 
 def _jsonable(value: Any) -> Any:
