@@ -85,6 +85,7 @@ QUERY_PARAMETERS: dict[str, tuple[tuple[str, ...], str]] = {
     "approach_clearance": (("approach_clearance",), "scalar"),
     "target_box": (("target", "box"), "box"),
     "target_indices": (("target", "indices"), "list"),
+    "gripper_preset": (("gripper", "preset"), "scalar"),
     "gripper_max_opening": (("gripper", "max_opening"), "scalar"),
     "gripper_finger_depth": (("gripper", "finger_depth"), "scalar"),
     "gripper_contact_clearance": (("gripper", "contact_clearance"), "scalar"),

@@ -78,7 +78,8 @@ def options_from_proto(req: Any) -> GraspOptions:
             tree["target"] = {}
     if req.HasField("gripper"):
         g, out = req.gripper, {}
-        for k in ("max_opening", "finger_depth", "contact_clearance", "tip_ahead_of_tcp", "tcp_to_hand_origin"):
+        for k in ("preset", "max_opening", "finger_depth", "contact_clearance", "tip_ahead_of_tcp",
+                  "tcp_to_hand_origin"):
             if g.HasField(k):
                 out[k] = getattr(g, k)
         for k in ("finger_box", "palm_size"):

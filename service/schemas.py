@@ -12,6 +12,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from orbitgrasp.model.collision import CollisionConfig
+from orbitgrasp.model.grasp import GRIPPERS
 from orbitgrasp.model.limits import (
     MAX_APPROACH_CLEARANCE,
     MAX_NUM_CENTERS,
@@ -45,6 +46,8 @@ __all__ = [
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = tuple[Finite, Finite, Finite]
 Length = Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)]
+#: The names of :data:`orbitgrasp.model.grasp.GRIPPERS`, in its order.
+GRIPPER_PRESETS = tuple(GRIPPERS)
 
 
 class _Strict(BaseModel):
@@ -93,8 +96,14 @@ class TargetOptions(_Strict):
 
 
 class GripperOptions(_Strict):
-    """Parallel-jaw gripper geometry, metres; an absent field keeps the Franka Panda value."""
+    """Parallel-jaw gripper geometry, metres: a named preset (default ``panda``), each field
+    given overriding the preset's value (the figures in brackets are the Panda's)."""
 
+    preset: Literal[GRIPPER_PRESETS] | None = Field(  # type: ignore[valid-type]
+        None,
+        description="named gripper: 'panda' (Franka Panda hand, the default) or 'robotiq_2f85' "
+        "(Robotiq 2F-85: 85 mm stroke, TCP 0.15 m from the flange)",
+    )
     max_opening: Length | None = Field(None, description="distance between the open finger pads (0.08)")
     finger_depth: Length | None = Field(None, description="pad length along the approach (0.05)")
     contact_clearance: Annotated[float, Field(ge=0.0, le=0.5, allow_inf_nan=False)] | None = Field(
@@ -150,7 +159,9 @@ class GraspOptions(_Strict):
         "(0: the grasp pose only); only used when collision_check is true",
     )
     target: TargetOptions | None = Field(None, description="grasps on this object only (k = 1)")
-    gripper: GripperOptions | None = Field(None, description="gripper geometry (default: Franka Panda)")
+    gripper: GripperOptions | None = Field(
+        None, description="gripper geometry: a preset and per-field overrides (default: Franka Panda)"
+    )
     return_coefficients: bool = Field(False, description="include per-point SH coefficients")
     return_point_quality: bool = Field(False, description="include the best quality per point")
     array_format: Literal["list", "base64"] = Field(

@@ -54,3 +54,72 @@ def test_spec_lengths_become_float_tuples() -> None:
     g = GripperSpec(finger_box=[0.02, 0.01, 0.09], palm_size=np.array([0.06, 0.2, 0.07]))
     assert g.finger_box == (0.02, 0.01, 0.09) and isinstance(g.palm_size, tuple)
     assert hash(g) == hash(replace(g))
+
+
+# --------------------------------------------------------------------------- the service
+
+
+def _options_config(options):
+    from orbitgrasp.service.core import DetectCall, model_arguments
+
+    return model_arguments(DetectCall(np.zeros((2, 3), np.float32), None, options))[1]
+
+
+def test_request_preset_then_field_overrides_reach_the_detector() -> None:
+    from orbitgrasp.service.schemas import GraspOptions
+
+    assert _options_config(GraspOptions()).gripper == PANDA
+    config = _options_config(GraspOptions.model_validate({"gripper": {"preset": "robotiq_2f85"}}))
+    assert config.gripper == ROBOTIQ_2F85
+    assert config.collision == CollisionConfig()  # the palm box: the 2F-85's own (GripperSpec.palm_size)
+    config = _options_config(GraspOptions.model_validate({"gripper": {"preset": "robotiq_2f85", "finger_depth": 0.03}}))
+    assert config.gripper == replace(ROBOTIQ_2F85, finger_depth=0.03)
+
+
+def test_every_transport_takes_the_preset() -> None:
+    from pydantic import ValidationError
+
+    from orbitgrasp.service._proto import grasps_pb2
+    from orbitgrasp.service.codec import options_from_query
+    from orbitgrasp.service.errors import ServiceError
+    from orbitgrasp.service.grpc_server import options_from_proto
+    from orbitgrasp.service.schemas import GraspOptions
+
+    by_query, _ = options_from_query([("gripper_preset", "robotiq_2f85"), ("gripper_max_opening", "0.07")])
+    by_grpc = options_from_proto(grasps_pb2.DetectRequest(gripper=grasps_pb2.Gripper(preset="robotiq_2f85",
+                                                                                     max_opening=0.07)))
+    assert by_query.gripper == by_grpc.gripper
+    assert _options_config(by_query).gripper == replace(ROBOTIQ_2F85, max_opening=0.07)
+    with pytest.raises(ValidationError, match="panda"):
+        GraspOptions.model_validate({"gripper": {"preset": "robotiq_3f"}})
+    with pytest.raises(ServiceError) as info:
+        options_from_query([("gripper_preset", "robotiq_3f")])
+    assert info.value.field == "gripper_preset"
+
+
+def test_service_decodes_grasps_for_the_preset(server_url: str) -> None:
+    """A live server: the 2F-85's grasps open 8.5 cm and put the TCP 3.45 cm from the contact."""
+    import httpx
+
+    from orbitgrasp.model.synthetic import synthetic_depth_scene
+
+    scene = synthetic_depth_scene(seed=1)
+    points = scene.points[np.random.default_rng(0).permutation(len(scene.points))[:4000]]
+    base = {"camera_position": scene.camera_position.tolist(), "num_centers": 2, "min_quality": 0.0,
+            "top_k": 5, "table_height": 0.05, "table_collision": False, "collision_check": False}
+    answers = {}
+    for name in ("panda", "robotiq_2f85"):
+        body = {"points": points.tolist(), **base, "gripper": {"preset": name}}
+        r = httpx.post(f"{server_url}/v1/grasps", json=body, timeout=120)
+        assert r.status_code == 200, r.text
+        answers[name] = r.json()["grasps"]
+        spec = GRIPPERS[name]
+        assert answers[name]
+        for g in answers[name]:
+            assert g["width"] == pytest.approx(spec.max_opening)
+            tcp = np.asarray(g["contact"]) - spec.tcp_offset * np.asarray(g["normal"])
+            np.testing.assert_allclose(g["position"], tcp, atol=1e-5)
+    # The same network: the same contacts, and the grasps differ by the TCP offset only.
+    assert [g["contact"] for g in answers["panda"]] == [g["contact"] for g in answers["robotiq_2f85"]]
+    r = httpx.post(f"{server_url}/v1/grasps", json={"points": points.tolist(), "gripper": {"preset": "x"}}, timeout=60)
+    assert r.status_code == 422 and r.json()["field"] == "gripper.preset", r.text

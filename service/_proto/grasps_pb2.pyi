@@ -56,7 +56,7 @@ class Target(_message.Message):
     def __init__(self, box: _Optional[_Union[Box, _Mapping]] = ..., indices: _Optional[_Union[Indices, _Mapping]] = ...) -> None: ...
 
 class Gripper(_message.Message):
-    __slots__ = ("max_opening", "finger_depth", "contact_clearance", "finger_box", "tip_ahead_of_tcp", "tcp_to_hand_origin", "palm_size")
+    __slots__ = ("max_opening", "finger_depth", "contact_clearance", "finger_box", "tip_ahead_of_tcp", "tcp_to_hand_origin", "palm_size", "preset")
     MAX_OPENING_FIELD_NUMBER: _ClassVar[int]
     FINGER_DEPTH_FIELD_NUMBER: _ClassVar[int]
     CONTACT_CLEARANCE_FIELD_NUMBER: _ClassVar[int]
@@ -64,6 +64,7 @@ class Gripper(_message.Message):
     TIP_AHEAD_OF_TCP_FIELD_NUMBER: _ClassVar[int]
     TCP_TO_HAND_ORIGIN_FIELD_NUMBER: _ClassVar[int]
     PALM_SIZE_FIELD_NUMBER: _ClassVar[int]
+    PRESET_FIELD_NUMBER: _ClassVar[int]
     max_opening: float
     finger_depth: float
     contact_clearance: float
@@ -71,7 +72,8 @@ class Gripper(_message.Message):
     tip_ahead_of_tcp: float
     tcp_to_hand_origin: float
     palm_size: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, max_opening: _Optional[float] = ..., finger_depth: _Optional[float] = ..., contact_clearance: _Optional[float] = ..., finger_box: _Optional[_Iterable[float]] = ..., tip_ahead_of_tcp: _Optional[float] = ..., tcp_to_hand_origin: _Optional[float] = ..., palm_size: _Optional[_Iterable[float]] = ...) -> None: ...
+    preset: str
+    def __init__(self, max_opening: _Optional[float] = ..., finger_depth: _Optional[float] = ..., contact_clearance: _Optional[float] = ..., finger_box: _Optional[_Iterable[float]] = ..., tip_ahead_of_tcp: _Optional[float] = ..., tcp_to_hand_origin: _Optional[float] = ..., palm_size: _Optional[_Iterable[float]] = ..., preset: _Optional[str] = ...) -> None: ...
 
 class DetectRequest(_message.Message):
     __slots__ = ("cloud", "camera_position", "workspace", "num_centers", "orbit_samples", "min_quality", "top_k", "nms", "max_approach_angle_deg", "table_height", "table_collision", "collision_check", "target", "gripper", "return_coefficients", "return_point_quality", "approach_clearance")
