@@ -15,7 +15,10 @@ import json
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from .config import config_to_dict
+from .cpu import resolve_precision
 from .detection import Detector
 from .weights_io import WeightsError, load_weights, sha256_file, tensor_checksum
 
@@ -32,8 +35,15 @@ def default_card() -> dict[str, Any]:
     return json.loads(DEFAULT_CARD.read_text())
 
 
-def load_detector(path: Path | None = None, *, device: str = "cpu") -> tuple[Detector, dict[str, Any]]:
+def load_detector(
+    path: Path | None = None, *, device: str = "cpu", precision: str = "fp32"
+) -> tuple[Detector, dict[str, Any]]:
     """The detector for the weights at ``path`` (default: the bundled model) and its model card.
+
+    ``precision`` is that of the network's per-edge matmuls (``fp32``, ``bf16`` or ``auto``:
+    bf16 only where the hardware has bf16 matmuls, :func:`orbitgrasp.model.cpu.resolve_precision`);
+    the card's ``edge_precision`` says which one runs. float32 (the default) gives the same
+    answers on every machine; bf16 deviates by about 5e-3 of the outputs' range.
 
     The card has at least ``name``, ``version``, ``trained``, ``parameters``, ``config``,
     ``sha256`` (of the file) and ``tensor_sha256`` (of its tensors alone). For the bundled model it is :data:`DEFAULT_CARD`; for other files it
@@ -71,4 +81,7 @@ def load_detector(path: Path | None = None, *, device: str = "cpu") -> tuple[Det
         "sha256": digest,
         "tensor_sha256": tensor_checksum(path),
     }
+    edge = resolve_precision(precision, device)
+    network.set_edge_dtype(torch.bfloat16 if edge == "bf16" else None)
+    card["edge_precision"] = edge
     return Detector(network, device=device), card

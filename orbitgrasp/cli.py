@@ -80,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--model", dest="model_path", type=Path, default=None,
                        help="weights (.safetensors); default: the bundled model")
     serve.add_argument("--device", choices=["cpu", "cuda"], default=None)
+    serve.add_argument("--precision", choices=["fp32", "bf16", "auto"], default=None,
+                       help="the network's per-edge matmuls (default fp32; auto: bf16 only with AMX/AVX512-BF16)")
     serve.add_argument("--grpc-port", dest="grpc_port", type=int, default=None,
                        help="also serve gRPC on this port (default: off)")
     serve.add_argument("--viewer", action="store_true", default=None,

@@ -14,6 +14,10 @@ number of concurrent clients (1, 4, 16) sends ``--requests`` detections of one
 - mean requests per network forward;
 - the server's resident memory (RSS) now and at its peak.
 
+``--full-frame`` measures whole 640 x 480 depth frames instead (264k points, float32 body,
+the service's default options, one client), as sent and with a workspace: latency p50/p99
+and the median server stages (parse, preprocess, queue, inference, postprocess).
+
 ``--preset l3m2`` serves random weights of that preset (the largest, for the memory
 figure). Use ``OMP_WAIT_POLICY=PASSIVE`` on a shared machine.
 """
@@ -161,6 +165,44 @@ def run_config(url: str, request: dict[str, Any], clients: int, total: int, toke
     }
 
 
+#: A table wide enough to fill the synthetic camera's whole 640 x 480 frame (264k points).
+FULL_FRAME_TABLE = (-1.5, 1.8)
+#: The workspace a robot controller would send with it: the objects' tabletop square.
+FULL_FRAME_WORKSPACE = "-0.05,-0.05,0.02,0.35,0.35,0.40"
+
+
+def full_frame(url: str, requests: int, token: str | None = None) -> list[dict[str, Any]]:
+    """Latency of whole 640 x 480 depth frames through ``POST /v1/grasps`` (float32 body, the
+    service's default options: k = 10, fitted table, collision check on), one client; once
+    as the camera gives it and once with a workspace. Rows: p50/p99 latency and the median
+    server stage times, seconds."""
+    scene = synthetic_depth_scene(seed=1, table_extent=FULL_FRAME_TABLE)
+    headers = {"content-type": "application/octet-stream"}
+    if token:
+        headers["authorization"] = f"Bearer {token}"
+    body = np.ascontiguousarray(scene.points, "<f4").tobytes()
+    camera = ",".join(repr(float(v)) for v in scene.camera_position)
+    rows = []
+    for name, extra in (("whole frame", {}), ("with workspace", {"workspace": FULL_FRAME_WORKSPACE})):
+        params = {"camera_position": camera, **extra}
+        lat, stages = [], []
+        with httpx.Client(base_url=url, timeout=600) as http:
+            for i in range(requests + 1):  # the first warms this path
+                t0 = time.perf_counter()
+                r = http.post("/v1/grasps", content=body, params=params, headers=headers)
+                seconds = time.perf_counter() - t0
+                r.raise_for_status()
+                out = r.json()
+                if i:
+                    lat.append(seconds)
+                    stages.append({**out["timing"], "parse": out["server_timing"]["parse"],
+                                   "queue": out["server_timing"]["queue"], "grasps": len(out["grasps"])})
+        med = {k: float(np.median([st[k] for st in stages])) for k in stages[0]}
+        rows.append({"case": name, "points": len(scene.points), "n": len(lat),
+                     "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), **med})
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--url", help="measure this running service instead of starting one")
@@ -172,7 +214,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--num-centers", type=int, default=2)
     parser.add_argument("--preset", default=None, help="serve random weights of this preset (e.g. l3m2)")
     parser.add_argument("--queue-size", type=int, default=64)
+    parser.add_argument("--full-frame", action="store_true",
+                        help="instead: whole 640 x 480 depth frames (264k points), default options, one client")
     args = parser.parse_args(argv)
+    from orbitgrasp.model.cpu import cpu_info, matmul_roofline
+
+    print(f"cpu: {cpu_info().describe()}; fp32 matmul roofline now {matmul_roofline():.0f} GFLOP/s")
 
     scene = synthetic_depth_scene(seed=1)
     keep = np.random.default_rng(0).permutation(len(scene.points))[: args.points]
@@ -184,6 +231,15 @@ def main(argv: list[str] | None = None) -> int:
         proc, url, weights = _start(args.preset, {"ORBITGRASP_QUEUE_SIZE": str(args.queue_size)})
     try:
         card = httpx.get(f"{url}/v1/model", headers={"authorization": f"Bearer {args.token}"} if args.token else None).json()
+        if args.full_frame:
+            print(f"model {card.get('name')}, whole 640 x 480 frames, float32 bodies, {os.cpu_count()} CPUs")
+            print(f"{'case':15} {'points':>7} {'n':>3} {'p50 s':>7} {'p99 s':>7} {'parse':>6} {'prep':>6} "
+                  f"{'queue':>6} {'infer':>6} {'post':>6} {'grasps':>6}")
+            for r in full_frame(url, args.requests, args.token):
+                print(f"{r['case']:15} {r['points']:7d} {r['n']:3d} {r['p50']:7.3f} {r['p99']:7.3f} {r['parse']:6.3f} "
+                      f"{r['preprocess']:6.3f} {r['queue']:6.3f} {r['inference']:6.3f} {r['postprocess']:6.3f} "
+                      f"{r['grasps']:6.0f}")
+            return 0
         print(f"model {card.get('name')} ({card.get('preset') or card.get('config', {}).get('lmax')}), "
               f"{args.points} points, k = {args.num_centers}, {os.cpu_count()} CPUs")
         print(f"{'format':7} {'clients':>7} {'n':>4} {'p50 s':>7} {'p99 s':>7} {'req/s':>6} {'queue s':>8} "

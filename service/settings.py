@@ -27,6 +27,11 @@ class Settings(BaseSettings):
     grpc_port: int | None = Field(None, ge=0, le=65535, description="also serve gRPC on host:grpc_port")
     model_path: Path | None = Field(None, description="weights (.safetensors); None: the bundled model")
     device: Literal["cpu", "cuda"] = "cpu"
+    precision: Literal["fp32", "bf16", "auto"] = Field(
+        "fp32",
+        description="the network's per-edge matmuls: fp32 (the same answers on every machine), bf16, or auto "
+        "(bf16 only where the CPU has AMX or AVX512-BF16, or the GPU supports it); /v1/model says which runs",
+    )
     torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads (None: torch's default)")
     warm_up: bool = Field(True, description="one detection on a synthetic scene before /readyz says ready")
     viewer: bool = Field(False, description="serve the interactive 3-D viewer at /viewer (keep off in production)")

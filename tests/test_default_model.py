@@ -33,6 +33,20 @@ def test_load_detector_serves_the_card():
     assert card["config"] == stored["config"]
     assert detector.network.config == get_preset(stored["preset"])
     assert card["parameters"] == stored["parameters"] == detector.network.num_parameters()
+    assert card["edge_precision"] == "fp32"  # the same answers on every machine by default
+
+
+def test_precision_auto_follows_the_cpu():
+    import torch
+
+    from orbitgrasp.model.cpu import resolve_precision
+
+    for asked in ("bf16", "auto"):
+        detector, card = default.load_detector(precision=asked)
+        want = resolve_precision(asked, "cpu")
+        assert card["edge_precision"] == want
+        edge = {m.edge_dtype for m in detector.network.modules() if hasattr(m, "edge_dtype")}
+        assert edge == {torch.bfloat16 if want == "bf16" else None}
 
 
 def test_a_damaged_file_is_refused(tmp_path, monkeypatch):
