@@ -123,3 +123,32 @@ def test_service_decodes_grasps_for_the_preset(server_url: str) -> None:
     assert [g["contact"] for g in answers["panda"]] == [g["contact"] for g in answers["robotiq_2f85"]]
     r = httpx.post(f"{server_url}/v1/grasps", json={"points": points.tolist(), "gripper": {"preset": "x"}}, timeout=60)
     assert r.status_code == 422 and r.json()["field"] == "gripper.preset", r.text
+
+
+# --------------------------------------------------------------------------- the client
+
+
+def test_client_preset_names_are_the_servers() -> None:
+    from orbitgrasp.service.schemas import GRIPPER_PRESETS as SERVED
+    from orbitgrasp_client._constants import GRIPPER_PRESETS
+
+    assert GRIPPER_PRESETS == tuple(GRIPPERS) == SERVED
+
+
+def test_client_cli_gripper_reaches_the_service(server_url: str, tmp_path, capsys) -> None:
+    from orbitgrasp.model.synthetic import synthetic_depth_scene
+    from orbitgrasp_client import DetectResponse
+    from orbitgrasp_client.cli import main as cli_main
+
+    scene = synthetic_depth_scene(seed=2)
+    cloud = tmp_path / "scene.npy"
+    np.save(cloud, scene.points[np.random.default_rng(0).permutation(len(scene.points))[:3000]])
+    out = tmp_path / "out.json"
+    camera = ",".join(f"{v:.4f}" for v in scene.camera_position)
+    rc = cli_main(["--url", server_url, "detect", str(cloud), "--gripper", "robotiq_2f85", "--camera", camera,
+                   "--num-centers", "2", "--min-quality", "0", "--table-height", "0.05", "--json", str(out)])
+    assert rc == 0, capsys.readouterr().err
+    grasps = DetectResponse.model_validate_json(out.read_text()).grasps
+    assert grasps and all(g.width == pytest.approx(ROBOTIQ_2F85.max_opening) for g in grasps)
+    with pytest.raises(SystemExit):
+        cli_main(["detect", str(cloud), "--gripper", "robotiq_3f"])

@@ -36,3 +36,8 @@ MAX_TOP_K = 1000
 #: Metres.
 MAX_APPROACH_CLEARANCE = 0.3
 MAX_TARGET_INDICES = 300_000
+
+#: The service's gripper presets, ``gripper={"preset": name}`` (a copy of the names of
+#: ``orbitgrasp.model.grasp.GRIPPERS``; a test of the server's repository checks that the
+#: two agree).
+GRIPPER_PRESETS = ("panda", "robotiq_2f85")

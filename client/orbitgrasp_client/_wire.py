@@ -83,7 +83,9 @@ class DetectOptions(TypedDict, total=False):
             ``collision_check``. A robot that approaches from 10 cm wants 0.1.
         target: ``{"box": {"lower", "upper"}}`` or ``{"indices": [...]}`` (rows of
             ``points``): grasps on that object only.
-        gripper: geometry overrides (``max_opening``, ``finger_depth``, ...; Panda default).
+        gripper: ``{"preset": name}`` (one of ``GRIPPER_PRESETS``: ``"panda"``, the
+            default, or ``"robotiq_2f85"``) and/or geometry overrides on top of it
+            (``max_opening``, ``finger_depth``, ...).
         return_coefficients: also return SH coefficients per preprocessed point.
         return_point_quality: also return the best quality per preprocessed point.
         array_format: ``"list"`` or ``"base64"`` for those per-point arrays; the client

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ._client import OrbitGraspClient
-from ._constants import DEFAULT_MAX_RETRIES, DEFAULT_TIMEOUT_S
+from ._constants import DEFAULT_MAX_RETRIES, DEFAULT_TIMEOUT_S, GRIPPER_PRESETS
 from ._errors import APIError
 from ._types import DetectResponse
 from ._wire import WIRE_FORMATS
@@ -103,6 +103,8 @@ def _parser() -> argparse.ArgumentParser:
                      help="z of the table plane (service: fitted to the cloud)")
     det.add_argument("--approach-clearance", type=float, default=None, metavar="METRES",
                      help="approach swept by the collision check, pre-grasp to grasp (service: 0.05)")
+    det.add_argument("--gripper", choices=GRIPPER_PRESETS, default=None,
+                     help="the gripper the grasps are for (service: panda)")
     det.add_argument("--wire-format", choices=WIRE_FORMATS, default="auto",
                      help="request body: raw float32 (binary), JSON, or auto (binary from 1000 points)")
     det.add_argument("--json", dest="json_out", default=None, metavar="OUT",
@@ -146,6 +148,7 @@ def _detect(client: OrbitGraspClient, args: argparse.Namespace) -> None:
             top_k=args.top,
             table_height=args.table_height,
             approach_clearance=args.approach_clearance,
+            gripper=None if args.gripper is None else {"preset": args.gripper},
         )
     for note in response.warnings:
         print(f"orbitgrasp-client: warning: {note}", file=sys.stderr)
