@@ -13,12 +13,14 @@ import asyncio
 import html.parser
 import importlib.util
 import io
+import json
 import os
 import re
 import shutil
 import signal
 import subprocess
 import tempfile
+import urllib.parse
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -77,11 +79,34 @@ class _Body(html.parser.HTMLParser):
         super().__init__()
         self.attrs: dict[str, str | None] = {}
         self.canvases = 0
+        self.links: list[str] = []
+        self.selected: list[str] = []
+        self.ticks: list[str] = []
+        self._in_ticks = 0
 
     def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        found = dict(attrs)
         if tag == "body":
-            self.attrs = dict(attrs)
+            self.attrs = found
         self.canvases += tag == "canvas"
+        if tag == "a" and found.get("href"):
+            self.links.append(found["href"])
+        if tag == "option" and "selected" in found:
+            self.selected.append(found.get("value") or "")
+        if found.get("id") == "legend-ticks":
+            self._in_ticks = 1
+        elif self._in_ticks and tag == "span":
+            self._in_ticks = 2
+
+    def handle_endtag(self, tag: str) -> None:
+        if self._in_ticks == 2 and tag == "span":
+            self._in_ticks = 1
+        elif self._in_ticks and tag == "div":
+            self._in_ticks = 0
+
+    def handle_data(self, data: str) -> None:
+        if self._in_ticks == 2 and data.strip():
+            self.ticks.append(data.strip())
 
 
 def page_state(url: str) -> _Body:
@@ -137,6 +162,8 @@ def test_viewer_renders_a_synthetic_cloud_in_headless_chromium(viewer_url: str, 
     assert body.canvases == 1
     assert int(state["data-points"]) > 1000 and int(state["data-grasps"]) == 10
     assert int(state["data-nonblank"]) > 5000
+    assert body.ticks == ["0.00", "0.25", "0.50", "0.75", "1.00"]  # the quality colour bar is labelled
+    assert json.loads(state["data-funnel"])["returned"] == 10
 
     shot = tmp_path / "viewer.png"
     chromium(f"{viewer_url}/viewer/?demo=synthetic&format=ply&min_quality=0&top_k=10", f"--screenshot={shot}")
@@ -153,11 +180,37 @@ def test_viewer_renders_a_synthetic_cloud_in_headless_chromium(viewer_url: str, 
 
 @pytest.mark.skipif(importlib.util.find_spec("pybullet") is None, reason="needs pybullet (the sim extra)")
 def test_viewer_shows_a_simulated_scene(viewer_url: str, tmp_path: Path) -> None:
-    scene = httpx.get(f"{viewer_url}/viewer/api/scene", params={"scene": "packed", "seed": 1}, timeout=60).json()
+    scene = httpx.get(f"{viewer_url}/viewer/api/scene", params={"scene": "pile", "seed": 1}, timeout=60).json()
     assert scene["points"]["shape"][0] > 1000 and len(scene["camera_position"]) == 3
-    body = page_state(f"{viewer_url}/viewer/?demo=scene&scene=packed&seed=1")
+    body = page_state(f"{viewer_url}/viewer/?demo=scene&scene=pile&seed=1")
     assert body.attrs.get("data-state") == "rendered", body.attrs
     assert int(body.attrs["data-points"]) > 500 and int(body.attrs["data-nonblank"]) > 5000
+    # The drop-down and the inputs show the scene on display and what it was detected with.
+    assert body.selected == ["pile"] and body.attrs["data-scene"] == "pile 1"
+    query = dict(urllib.parse.parse_qsl(body.attrs["data-query"]))
+    assert np.allclose([float(v) for v in query["camera_position"].split(",")], scene["camera_position"], atol=1e-4)
+    assert float(query["table_height"]) == pytest.approx(scene["table_height"])
+    assert body.attrs["data-table"] == f"given {scene['table_height']}"
+
+
+def test_the_empty_page_links_the_demos_and_uploads_take_camera_table_and_workspace(viewer_url: str) -> None:
+    empty = page_state(f"{viewer_url}/viewer/")
+    assert empty.attrs.get("data-state") == "ready"
+    assert "?demo=scene&scene=pile&seed=0" in empty.links and "?demo=synthetic" in empty.links
+    page = httpx.get(f"{viewer_url}/viewer/", timeout=10).text
+    for field in ('id="camera"', 'id="table-height"', 'id="workspace"'):
+        assert field in page, field
+    # The upload path (the page's .npy reader) with the three inputs filled from the URL.
+    url = (f"{viewer_url}/viewer/?demo=synthetic&format=npy&min_quality=0&top_k=5"
+           "&camera=0.5,-0.2,0.5&table_height=0.05&workspace=0,0,0.04,0.3,0.3,0.3")
+    body = page_state(url)
+    assert body.attrs.get("data-state") == "rendered", body.attrs
+    query = dict(urllib.parse.parse_qsl(body.attrs["data-query"]))
+    assert query["camera_position"] == "0.5,-0.2,0.5" and query["table_height"] == "0.05"
+    assert query["workspace"] == "0,0,0.04,0.3,0.3,0.3"
+    assert body.attrs["data-table"] == "given 0.05"
+    bad = page_state(f"{viewer_url}/viewer/?demo=synthetic&format=npy&camera=1,2")
+    assert bad.attrs.get("data-state") == "error" and "camera" in bad.attrs["data-error"]
 
 
 def test_with_a_token_the_page_loads_and_the_viewer_api_needs_the_token() -> None:

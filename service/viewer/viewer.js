@@ -8,9 +8,12 @@
 // coloured by quality. All URLs are relative: nothing is fetched from anywhere else.
 //
 // URL parameters: demo=synthetic (with format=npy|ply: through the upload parsers) or
-// demo=scene (with scene=pile|packed, seed=N); top_k, min_quality, num_centers.
+// demo=scene (with scene=pile|packed, seed=N); top_k, min_quality, num_centers; camera
+// (x,y,z), table_height and workspace (x0,y0,z0,x1,y1,z1) fill the cloud's inputs, which
+// every detection reads (a scene or the synthetic example fills them with its own).
 // When a cloud has been drawn, <body> gets data-state="rendered", data-points,
-// data-grasps and data-nonblank (canvas pixels that differ from the background).
+// data-grasps, data-nonblank (canvas pixels that differ from the background), data-query
+// (the options sent) and data-funnel (the answer's stage counts, JSON).
 
 import * as THREE from "three";
 import { OrbitControls } from "./vendor/OrbitControls.js";
@@ -97,10 +100,19 @@ function css(rgb) {
   return `rgb(${rgb.map((c) => Math.round(c * 255)).join(",")})`;
 }
 
-function legend(stops, left, right) {
-  const steps = [0, 0.25, 0.5, 0.75, 1].map((t) => `${css(ramp(stops, t))} ${t * 100}%`).join(", ");
+const TICKS = [0, 0.25, 0.5, 0.75, 1];
+
+// The colour bar and its tick labels: label(t) for t in TICKS (t: position along the bar).
+function legend(stops, title, label) {
+  const steps = TICKS.map((t) => `${css(ramp(stops, t))} ${t * 100}%`).join(", ");
   $("legend").style.background = `linear-gradient(to right, ${steps})`;
-  $("legend").title = `${left} to ${right}`;
+  $("legend").title = title;
+  $("legend-ticks").replaceChildren(...TICKS.map((t) => {
+    const tick = document.createElement("span");
+    tick.style.left = `${t * 100}%`;
+    tick.textContent = label(t);
+    return tick;
+  }));
 }
 
 // ------------------------------------------------------------------ file readers
@@ -266,13 +278,46 @@ async function failure(response) {
   return new Error(`${response.status}: ${detail}`);
 }
 
+// The numbers of a comma-separated input (count of them), or null when it is empty.
+function vectorInput(id, count, what) {
+  const text = $(id).value.trim();
+  if (!text) return null;
+  const values = text.split(/[\s,]+/).map(Number);
+  if (values.length !== count || values.some((v) => !Number.isFinite(v))) {
+    throw new Error(`${what}: expected ${count} comma-separated numbers, got "${text}"`);
+  }
+  return values;
+}
+
+// Camera, table and workspace of the next detection, from the inputs.
+function cloudOptions() {
+  const camera = vectorInput("camera", 3, "camera");
+  const workspace = vectorInput("workspace", 6, "workspace");
+  if (workspace && workspace.slice(0, 3).some((v, k) => v > workspace[k + 3])) {
+    throw new Error("workspace: the lower corner (x0,y0,z0) exceeds the upper corner (x1,y1,z1)");
+  }
+  const table = $("table-height").value.trim();
+  if (table && !Number.isFinite(Number(table))) throw new Error(`table height: not a number: "${table}"`);
+  return { camera, workspace, table_height: table ? Number(table) : null };
+}
+
+// Show a cloud's own camera, table and workspace in the inputs.
+function fillCloudOptions({ camera, table_height: table, workspace }) {
+  const fmt = (v) => String(Number(v.toFixed(4)));
+  $("camera").value = camera ? camera.map(fmt).join(",") : "";
+  $("table-height").value = table != null ? fmt(table) : "";
+  $("workspace").value = workspace ? [...workspace.lower, ...workspace.upper].map(fmt).join(",") : "";
+}
+
 async function detect(input) {
   const q = new URLSearchParams({ return_point_quality: "true", array_format: "base64" });
   const options = { top_k: $("top-k").value, min_quality: $("min-quality").value, num_centers: $("num-centers").value };
   for (const [k, v] of Object.entries(options)) if (v !== "") q.set(k, v);
-  if (input.camera) q.set("camera_position", input.camera.join(","));
-  if (input.extra.table_height != null) q.set("table_height", String(input.extra.table_height));
-  if (input.extra.workspace) q.set("workspace", [...input.extra.workspace.lower, ...input.extra.workspace.upper].join(","));
+  const { camera: cam, workspace, table_height: table } = cloudOptions();
+  if (cam) q.set("camera_position", cam.join(","));
+  if (table != null) q.set("table_height", String(table));
+  if (workspace) q.set("workspace", workspace.join(","));
+  body.dataset.query = q.toString();
   const response = await fetch(`../v1/grasps?${q}`, {
     method: "POST",
     headers: { "Content-Type": "application/octet-stream", ...authHeaders() },
@@ -282,7 +327,10 @@ async function detect(input) {
   const answer = await response.json();
   const cloud = answer.cloud_points ? decodeArray(answer.cloud_points).values : input.points;
   const quality = answer.point_quality ? decodeArray(answer.point_quality).values : null;
-  return { grasps: answer.grasps, cloud, quality, model: answer.model, timing: answer.timing, table: answer.table };
+  return {
+    grasps: answer.grasps, cloud, quality, model: answer.model, timing: answer.timing, table: answer.table,
+    funnel: answer.funnel || null, camera: cam,
+  };
 }
 
 // ------------------------------------------------------------------ drawing
@@ -305,7 +353,8 @@ function pointColors(points, quality) {
   let zmax = -Infinity;
   for (let i = 0; i < n; i++) { zmin = Math.min(zmin, points[3 * i + 2]); zmax = Math.max(zmax, points[3 * i + 2]); }
   const byQuality = colorBy() === "quality" && quality;
-  if (byQuality) legend(HEAT_STOPS, "quality 0", "1"); else legend(HEIGHT_STOPS, "low", "high");
+  if (byQuality) legend(HEAT_STOPS, "best grasp quality per point (grey: not predicted)", (t) => t.toFixed(2));
+  else legend(HEIGHT_STOPS, "height z, cm", (t) => `${(100 * (zmin + t * (zmax - zmin))).toFixed(1)} cm`);
   for (let i = 0; i < n; i++) {
     let rgb;
     if (byQuality) rgb = Number.isNaN(quality[i]) ? NO_VALUE : ramp(HEAT_STOPS, quality[i]);
@@ -369,7 +418,7 @@ function draw({ reframe = false } = {}) {
     content.add(graspLines(grasps, (g) => linear(ramp(GRASP_STOPS, g.quality))));
     if (state.selected >= 0) content.add(graspLines([grasps[state.selected]], () => SELECTED.toArray()));
   }
-  if (reframe) frame(points, input.camera);
+  if (reframe) frame(points, (result && result.camera) || input.camera);
   resize();
   render();
   body.dataset.points = String(points.length / 3);
@@ -395,6 +444,25 @@ function select(i) {
   state.selected = state.selected === i ? -1 : i;
   [...$("grasps").tBodies[0].rows].forEach((tr, k) => tr.classList.toggle("selected", k === state.selected));
   draw();
+}
+
+// Why an answer has no grasps: the first stage of its funnel that left nothing.
+const STAGE_HINTS = {
+  points: "preprocessing removed every point (check the workspace)",
+  candidates: "no point was predicted for (check the table height and that z is up)",
+  approach: "every approach direction was filtered out (is z up?)",
+  table: "every grasp's fingers reach below the table (check the table height)",
+  target: "no candidate lies on the target",
+  quality: "nothing reached the minimum quality (lower it, or give the camera)",
+  collision: "every grasp's hand meets the cloud or the table",
+};
+
+function whyEmpty(result) {
+  if (result.grasps.length || !result.funnel) return "";
+  const stages = Object.entries(result.funnel);
+  const empty = stages.find(([, n]) => n === 0);
+  const counts = stages.map(([k, n]) => `${k} ${n}`).join(" → ");
+  return `\nno grasps: ${empty ? STAGE_HINTS[empty[0]] || `${empty[0]} left nothing` : "none returned"}\n${counts}`;
 }
 
 function status(text, kind) {
@@ -423,10 +491,13 @@ async function runDetection() {
     listGrasps(state.result.grasps);
     draw();
     const seconds = ((performance.now() - t0) / 1000).toFixed(2);
-    const model = state.result.model;
+    const { model, funnel, table } = state.result;
+    body.dataset.funnel = JSON.stringify(funnel);
+    body.dataset.table = table ? `${table.source} ${table.height}` : "";
     status(
       `${input.name}: ${input.points.length / 3} points, ${state.result.cloud.length / 3} after preprocessing, ` +
-        `${state.result.grasps.length} grasps in ${seconds} s\nmodel ${model.name}${model.trained ? "" : " (untrained)"}`,
+        `${state.result.grasps.length} grasps in ${seconds} s\nmodel ${model.name}${model.trained ? "" : " (untrained)"}` +
+        (table ? `; table z = ${table.height.toFixed(3)} (${table.source})` : "") + whyEmpty(state.result),
       "rendered",
     );
   } catch (err) {
@@ -435,11 +506,22 @@ async function runDetection() {
   }
 }
 
+// An uploaded file: detected with the camera, table and workspace typed in the inputs.
 async function loadFile(name, buffer) {
   const lower = name.toLowerCase();
   const points = lower.endsWith(".ply") ? parsePly(buffer) : parseNpy(buffer);
   if (!points.length) throw new Error(`${name}: no points`);
-  await show({ name, points, camera: null, extra: {} });
+  await show({ name, points, camera: cloudOptions().camera, extra: {} });
+}
+
+// The scene drop-down and seed show the scene on display.
+function reflectScene(kind, seed) {
+  const select = $("scene-kind");
+  select.value = kind;
+  for (const option of select.options) option.toggleAttribute("selected", option.value === kind);
+  $("scene-seed").value = String(seed);
+  $("scene-seed").setAttribute("value", String(seed));
+  body.dataset.scene = `${kind} ${seed}`;
 }
 
 async function loadScene(kind, seed) {
@@ -448,6 +530,8 @@ async function loadScene(kind, seed) {
   if (!response.ok) throw await failure(response);
   const s = await response.json();
   const points = decodeArray(s.points).values;
+  reflectScene(s.scene, s.seed);
+  fillCloudOptions({ camera: s.camera_position, table_height: s.table_height, workspace: s.workspace });
   await show({
     name: `${s.scene} scene, seed ${s.seed} (${s.objects} objects)`,
     points,
@@ -460,6 +544,7 @@ async function loadSynthetic(format) {
   const points = syntheticCloud();
   if (format === "npy") return loadFile("synthetic.npy", asNpy(points));
   if (format === "ply") return loadFile("synthetic.ply", asPly(points));
+  fillCloudOptions({ camera: SYNTHETIC_CAMERA, table_height: 0.05, workspace: null });
   return show({ name: "synthetic example", points, camera: SYNTHETIC_CAMERA, extra: { table_height: 0.05 } });
 }
 
@@ -475,9 +560,11 @@ function guarded(task) {
 }
 
 async function start() {
-  for (const [param, id] of [["top_k", "top-k"], ["min_quality", "min-quality"], ["num_centers", "num-centers"]]) {
-    if (params.has(param)) $(id).value = params.get(param);
-  }
+  const fromUrl = [
+    ["top_k", "top-k"], ["min_quality", "min-quality"], ["num_centers", "num-centers"],
+    ["camera", "camera"], ["table_height", "table-height"], ["workspace", "workspace"],
+  ];
+  for (const [param, id] of fromUrl) if (params.has(param)) $(id).value = params.get(param);
   try {
     const response = await fetch("api/config", { headers: authHeaders() });
     if (response.ok) {
@@ -510,7 +597,8 @@ async function start() {
   const demo = params.get("demo");
   if (demo === "synthetic") await guarded(loadSynthetic)(params.get("format"));
   else if (demo === "scene") await guarded(loadScene)(params.get("scene") || "packed", params.get("seed") || 0);
-  else status("Load a cloud: upload a file, simulate a scene or try the synthetic example.", "ready");
+  else status("Load a cloud: try a demo above, upload a file (with its camera, table and workspace), " +
+    "simulate a scene or try the synthetic example.", "ready");
 }
 
 resize();
