@@ -33,19 +33,32 @@ import numpy as np
 from ._types import DetectResponse, Grasp
 
 __all__ = [
+    "UR5",
+    "UR5E",
+    "UR_ARMS",
+    "UR_HOME",
+    "ReachablePick",
+    "URArm",
     "Waypoints",
+    "half_turn",
     "invert_transform",
+    "pick_poses",
     "pregrasp_waypoints",
     "quaternion_to_rotation",
+    "reachable_pick",
     "rotation_to_quaternion",
     "rotation_to_rotvec",
     "rotvec_to_rotation",
     "to_base_frame",
     "transform_points",
+    "ur_forward",
+    "ur_inverse",
+    "ur_nearest_solution",
     "ur_pose",
     "ur_pose_to_matrix",
     "urscript_movel",
     "urscript_pose",
+    "wrist_friendly",
 ]
 
 #: Tolerance for "is a rigid transform" (orthonormality, last row).
@@ -353,3 +366,282 @@ def urscript_movel(
     if not (a > 0 and v > 0):
         raise ValueError("a and v must be > 0")
     return f"movel({urscript_pose(t_base_grasp, tool_offset=tool_offset, digits=digits)}, a={a:g}, v={v:g})"
+
+
+# --------------------------------------------------------------------------- pick sequence
+
+
+def half_turn(t_base_grasp: Any) -> np.ndarray:
+    """The same parallel-jaw grasp with the fingers swapped: ``T @ Rz(π)`` (hand x and y
+    negated, approach and TCP unchanged). ``(..., 4, 4)`` -> ``(..., 4, 4)``."""
+    t = _transforms(t_base_grasp, "t_base_grasp").copy()
+    t[..., :3, :2] *= -1.0
+    return t
+
+
+def wrist_friendly(t_base_grasp: Any, *, t_base_robot: Any = None) -> np.ndarray:
+    """Of a grasp ``T`` and its :func:`half_turn`, the one whose hand x axis points away from
+    the robot: ``(4, 4)`` -> ``(4, 4)``.
+
+    A parallel gripper grasps the same with either finger on either side, and the two
+    poses differ by π about the approach, which is joint 6 of a UR (with the flange x
+    along the hand x, as with a 2F-85 mounted straight). The rule: with ``u`` the
+    horizontal direction from the robot base's origin (``t_base_robot``, default: the
+    frame of ``t_base_grasp``) to the TCP, keep the pose whose hand x has ``x · u >= 0``;
+    when ``x`` is (nearly, ``|x · u| < 1e-6``) perpendicular to ``u``, or the TCP is
+    above the base's origin, the one whose x points down (``x_z <= 0``), then along the
+    base's +y. The same grasp always gives the same answer, and neighbouring grasps do
+    not swap the wrist back and forth. :func:`reachable_pick` tries the other half-turn
+    when this one is out of the arm's reach.
+    """
+    t = _transforms(t_base_grasp, "t_base_grasp")
+    if t.shape != (4, 4):
+        raise ValueError(f"t_base_grasp must be one 4x4 pose, got {t.shape}")
+    base = np.eye(4) if t_base_robot is None else _transforms(t_base_robot, "t_base_robot")
+    local = invert_transform(base) @ t  # the grasp in the robot's base frame
+    x, p = local[:3, 0], local[:3, 3]
+    horizontal = np.array([p[0], p[1], 0.0])
+    norm = np.linalg.norm(horizontal)
+    for score in (x @ horizontal / norm if norm > 1e-9 else 0.0, -x[2], x[1]):
+        if abs(score) >= 1e-6:
+            return t.copy() if score > 0 else half_turn(t)
+    return t.copy()
+
+
+def pick_poses(
+    t_base_grasp: Any,
+    *,
+    pregrasp_distance: float = 0.05,
+    lift_height: float = 0.10,
+    retreat_distance: float = 0.05,
+    up: Sequence[float] = (0.0, 0.0, 1.0),
+) -> list[np.ndarray]:
+    """``[pregrasp, grasp, lift, retreat]``: the hand poses ``(4, 4)`` of one pick, in the
+    base frame, each with the grasp's orientation.
+
+    - ``pregrasp``: ``pregrasp_distance`` back along the approach (hand -z): the arm
+      moves from there linearly to the grasp;
+    - ``grasp``: close the gripper here;
+    - ``lift``: ``lift_height`` straight up (``up``) from the grasp, with the object;
+    - ``retreat``: ``retreat_distance`` further back along the approach from the lift,
+      away from the neighbours (straight up again for a top-down grasp).
+
+    Distances in metres, each >= 0 (see :func:`pregrasp_waypoints`).
+    """
+    if not retreat_distance >= 0.0:
+        raise ValueError("retreat_distance must be >= 0")
+    w = pregrasp_waypoints(t_base_grasp, approach_distance=pregrasp_distance, retreat_height=lift_height, up=up)
+    retreat = w.retreat.copy()
+    retreat[:3, 3] -= retreat_distance * w.grasp[:3, 2]
+    return [w.pregrasp, w.grasp, w.retreat, retreat]
+
+
+# --------------------------------------------------------------------------- UR kinematics
+
+
+class URArm(NamedTuple):
+    """A Universal Robots arm's standard Denavit-Hartenberg parameters (metres, radians)
+    and joint limits: ``T_base_flange = A1 ... A6``, ``A_i = Rz(q_i) Tz(d_i) Tx(a_i) Rx(alpha_i)``.
+
+    The base frame is the controller's ``base`` (the frame of ``movel`` poses; ROS's
+    ``base_link`` is this frame turned by π about z), the last frame the tool flange
+    (``tool0``), z out of the flange.
+    """
+
+    name: str
+    d: tuple[float, float, float, float, float, float]
+    a: tuple[float, float, float, float, float, float]
+    alpha: tuple[float, float, float, float, float, float]
+    joint_limits: tuple[float, float] = (-2.0 * np.pi, 2.0 * np.pi)
+
+
+_UR_ALPHA = (np.pi / 2, 0.0, 0.0, np.pi / 2, -np.pi / 2, 0.0)
+#: UR5 (CB3) and UR5e, the DH parameters Universal Robots publishes; every joint ±360°.
+UR5 = URArm("ur5", (0.089159, 0.0, 0.0, 0.10915, 0.09465, 0.0823), (0.0, -0.425, -0.39225, 0.0, 0.0, 0.0), _UR_ALPHA)
+UR5E = URArm("ur5e", (0.1625, 0.0, 0.0, 0.1333, 0.0997, 0.0996), (0.0, -0.425, -0.3922, 0.0, 0.0, 0.0), _UR_ALPHA)
+UR_ARMS = {"ur5": UR5, "ur5e": UR5E}
+
+
+def _dh(q: np.ndarray, d: float, a: float, alpha: float) -> np.ndarray:
+    """``(..., 4, 4)`` DH transforms for joint angles ``q`` ``(...)``."""
+    c, s = np.cos(q), np.sin(q)
+    ca, sa = np.cos(alpha), np.sin(alpha)
+    t = np.zeros((*np.shape(q), 4, 4))
+    t[..., 0, 0], t[..., 0, 1], t[..., 0, 2], t[..., 0, 3] = c, -s * ca, s * sa, a * c
+    t[..., 1, 0], t[..., 1, 1], t[..., 1, 2], t[..., 1, 3] = s, c * ca, -c * sa, a * s
+    t[..., 2, 1], t[..., 2, 2], t[..., 2, 3] = sa, ca, d
+    t[..., 3, 3] = 1.0
+    return t
+
+
+def ur_forward(q: Any, arm: URArm = UR5) -> np.ndarray:
+    """Joint angles ``(..., 6)`` (radians) -> ``T_base_flange`` ``(..., 4, 4)``."""
+    joints = np.asarray(q, dtype=np.float64)
+    if joints.shape[-1:] != (6,):
+        raise ValueError(f"q must have shape (..., 6), got {joints.shape}")
+    t = np.broadcast_to(np.eye(4), (*joints.shape[:-1], 4, 4)).copy()
+    for i in range(6):
+        t = t @ _dh(joints[..., i], arm.d[i], arm.a[i], arm.alpha[i])
+    return t
+
+
+def _wrap(angle: np.ndarray | float) -> np.ndarray:
+    """Angles to ``(-π, π]``."""
+    return np.pi - np.mod(np.pi - np.asarray(angle, dtype=np.float64), 2.0 * np.pi)
+
+
+def ur_inverse(t_base_flange: Any, arm: URArm = UR5, *, tolerance: float = 1e-6) -> np.ndarray:
+    """Every joint solution ``(K, 6)``, ``K <= 8``, each angle in ``(-π, π]``, that puts the
+    flange at ``t_base_flange`` ``(4, 4)``: the closed form for the UR's geometry (three
+    parallel axes, an offset wrist), after Hawkins, "Analytic inverse kinematics for the
+    Universal Robots UR-5/UR-10 arms" (2013): ``q1`` from the wrist centre, ``q5`` and
+    ``q6`` from the flange's axes, then ``q2, q3`` as a planar two-link arm and ``q4``
+    the rest of the planar rotation.
+
+    Branches: shoulder left/right (``q1``), wrist up/down (``q5``), elbow up/down (``q3``).
+    Solutions whose forward kinematics miss the pose by more than ``tolerance`` (metres,
+    and radians of each axis) are dropped; an unreachable pose gives ``(0, 6)``. At the
+    wrist singularity (``sin q5 = 0``, joints 4 and 6 aligned) ``q6 = 0`` is taken.
+    Each angle may also be driven as ``q ± 2π`` within the joint limits
+    (:func:`ur_nearest_solution` chooses).
+    """
+    t = _transforms(t_base_flange, "t_base_flange")
+    if t.shape != (4, 4):
+        raise ValueError(f"t_base_flange must be one 4x4 pose, got {t.shape}")
+    _, _, _, d4, _, d6 = arm.d
+    a2, a3 = arm.a[1], arm.a[2]
+    p06 = t[:3, 3]
+    p05 = p06 - d6 * t[:3, 2]
+    r05 = float(np.hypot(p05[0], p05[1]))
+    if r05 < abs(d4):
+        return np.zeros((0, 6))
+    t60 = invert_transform(t)
+    out: list[list[float]] = []
+    for s1 in (1.0, -1.0):
+        q1 = np.arctan2(p05[1], p05[0]) + s1 * np.arccos(d4 / r05) + np.pi / 2
+        c1, sn1 = np.cos(q1), np.sin(q1)
+        c5 = (p06[0] * sn1 - p06[1] * c1 - d4) / d6
+        if abs(c5) > 1.0 + 1e-9:
+            continue
+        for s5 in (1.0, -1.0):
+            q5 = s5 * np.arccos(np.clip(c5, -1.0, 1.0))
+            sn5 = np.sin(q5)
+            if abs(sn5) < 1e-9:
+                q6 = 0.0
+            else:
+                q6 = np.arctan2((-t60[1, 0] * sn1 + t60[1, 1] * c1) / sn5, (t60[0, 0] * sn1 - t60[0, 1] * c1) / sn5)
+            t01 = _dh(np.float64(q1), arm.d[0], arm.a[0], arm.alpha[0])
+            t45 = _dh(np.float64(q5), arm.d[4], arm.a[4], arm.alpha[4])
+            t56 = _dh(np.float64(q6), arm.d[5], arm.a[5], arm.alpha[5])
+            t14 = invert_transform(t01) @ t @ invert_transform(t45 @ t56)
+            # Joints 2-4 are a planar arm in frame 1's xy plane: origin 4 at
+            # a2 (cos q2, sin q2) + a3 (cos(q2 + q3), sin(q2 + q3)).
+            p14 = t14[:3, 3]
+            c3 = (p14[0] ** 2 + p14[1] ** 2 - a2**2 - a3**2) / (2.0 * a2 * a3)
+            if abs(c3) > 1.0 + 1e-9:
+                continue
+            for s3 in (1.0, -1.0):
+                q3 = s3 * np.arccos(np.clip(c3, -1.0, 1.0))
+                q2 = np.arctan2(p14[1], p14[0]) - np.arctan2(a3 * np.sin(q3), a2 + a3 * np.cos(q3))
+                t12 = _dh(np.float64(q2), arm.d[1], arm.a[1], arm.alpha[1])
+                t23 = _dh(np.float64(q3), arm.d[2], arm.a[2], arm.alpha[2])
+                t34 = invert_transform(t12 @ t23) @ t14
+                q4 = np.arctan2(t34[1, 0], t34[0, 0])
+                out.append([q1, q2, q3, q4, q5, q6])
+    if not out:
+        return np.zeros((0, 6))
+    q = _wrap(np.asarray(out))
+    error = ur_forward(q, arm) - t
+    good = (np.abs(error[:, :3, :]).max(axis=(1, 2)) <= tolerance)
+    return q[good]
+
+
+def ur_nearest_solution(solutions: Any, q_near: Any, arm: URArm = UR5) -> np.ndarray | None:
+    """Of the IK ``solutions`` ``(K, 6)``, each joint shifted by a multiple of 2π within
+    ``arm.joint_limits`` to lie nearest ``q_near`` ``(6,)``, the one nearest ``q_near``
+    (largest joint move smallest, then the sum of moves); ``None`` when there is none."""
+    sols = np.asarray(solutions, dtype=np.float64).reshape(-1, 6)
+    ref = np.asarray(q_near, dtype=np.float64)
+    if ref.shape != (6,):
+        raise ValueError(f"q_near must have shape (6,), got {ref.shape}")
+    if sols.shape[0] == 0:
+        return None
+    lo, hi = arm.joint_limits
+    shifted = ref + _wrap(sols - ref)  # each joint within π of the reference
+    shifted = np.where(shifted > hi, shifted - 2 * np.pi, np.where(shifted < lo, shifted + 2 * np.pi, shifted))
+    inside = ((shifted >= lo - 1e-9) & (shifted <= hi + 1e-9)).all(axis=1)
+    if not inside.any():
+        return None
+    shifted = shifted[inside]
+    moves = np.abs(shifted - ref)
+    best = np.lexsort((moves.sum(axis=1), moves.max(axis=1)))[0]
+    return shifted[best]
+
+
+#: A UR's usual pose above the table, looking down (radians): a reference for
+#: :func:`ur_nearest_solution`.
+UR_HOME = (0.0, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0)
+
+
+class ReachablePick(NamedTuple):
+    """A grasp an arm can execute: its rank among the candidates, the pick's hand poses
+    (:func:`pick_poses`, base frame of the robot's ``movel``), and a joint solution for
+    each pose ``(4, 6)`` (radians)."""
+
+    index: int
+    poses: list[np.ndarray]
+    joints: np.ndarray
+
+
+def reachable_pick(
+    t_world_grasps: Any,
+    *,
+    arm: URArm = UR5,
+    t_world_base: Any = None,
+    t_flange_grasp: Any = None,
+    q_near: Sequence[float] = UR_HOME,
+    **pick: float,
+) -> ReachablePick | None:
+    """The first grasp (in the order given, best first) whose whole pick the arm reaches.
+
+    Args:
+        t_world_grasps: hand poses ``(4, 4)`` or ``(G, 4, 4)`` in the cloud's frame ``W``.
+        arm: :data:`UR5` or :data:`UR5E`.
+        t_world_base: ``T_W_B``, the robot base (the controller's ``base``) in ``W``;
+            default identity.
+        t_flange_grasp: ``T_flange_G``, the hand frame in the flange frame; default the
+            Robotiq 2F-85 mounted straight: 0.15 m along the flange's z, the fingers
+            closing along its y (identity rotation).
+        q_near: joints the arm starts from; each pose's solution is the one nearest the
+            previous pose's (the first: nearest ``q_near``).
+        pick: :func:`pick_poses` distances (``pregrasp_distance``, ``lift_height``,
+            ``retreat_distance``).
+
+    Each grasp is first taken with :func:`wrist_friendly`'s half-turn, then with the
+    other. Returns ``None`` when no grasp's pre-grasp, grasp, lift and retreat all have
+    an IK solution within the joint limits.
+    """
+    poses = _transforms(t_world_grasps, "t_world_grasps").reshape(-1, 4, 4)
+    t_w_b = np.eye(4) if t_world_base is None else _transforms(t_world_base, "t_world_base")
+    if t_flange_grasp is None:
+        t_f_g = np.eye(4)
+        t_f_g[2, 3] = 0.15
+    else:
+        t_f_g = _transforms(t_flange_grasp, "t_flange_grasp")
+    t_b_w = invert_transform(t_w_b)
+    t_g_f = invert_transform(t_f_g)
+    start = np.asarray(q_near, dtype=np.float64)
+    for index, t_w_g in enumerate(poses):
+        t_b_g = t_b_w @ t_w_g
+        first = wrist_friendly(t_b_g)
+        for candidate in (first, half_turn(first)):
+            sequence = pick_poses(candidate, **pick)
+            joints, q = [], start
+            for pose in sequence:
+                q = ur_nearest_solution(ur_inverse(pose @ t_g_f, arm), q, arm)
+                if q is None:
+                    break
+                joints.append(q)
+            else:
+                return ReachablePick(index, sequence, np.asarray(joints))
+    return None
