@@ -36,7 +36,6 @@ from pathlib import Path
 import numpy as np
 
 from orbitgrasp_client import APIError, DetectResponse, OrbitGraspClient
-from orbitgrasp_client._constants import GRIPPER_PRESETS
 from orbitgrasp_client.cli import join_vector_values
 from orbitgrasp_client.io import depth_to_cloud, read_cloud
 from orbitgrasp_client.robot import (
@@ -110,7 +109,7 @@ def _parser() -> argparse.ArgumentParser:
                     "--t-base-camera)")
     ap.add_argument("--table-height", type=float, default=None, help="table z in the base frame")
     ap.add_argument("--min-quality", type=float, default=0.0, help="lowest quality accepted (%(default)s)")
-    ap.add_argument("--gripper", choices=GRIPPER_PRESETS, default="robotiq_2f85", help="(%(default)s)")
+    ap.add_argument("--gripper", default="robotiq_2f85", help="the service's gripper preset (%(default)s)")
     ap.add_argument("--arm", choices=[*UR_ARMS, "none"], default="ur5", help="reachability check (%(default)s)")
     ap.add_argument("--tcp", default="0,0,0.15,0,0,0", help="the controller's TCP in the flange frame (%(default)s)")
     ap.add_argument("--tool-offset", default="0,0,0,0,0,0", help="the grasp frame in the TCP frame, x,y,z,rx,ry,rz")
