@@ -25,7 +25,7 @@ import io
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -43,6 +43,12 @@ POINT_CMAP = "magma"
 HIGHLIGHT_COLOR = "#1f5fff"
 #: Default view (elevation, azimuth) in degrees.
 DEFAULT_VIEW = (35.0, -60.0)
+#: With ``focus="objects"``: points less than this (metres) above the table are not objects,
+#: and the framed box reaches this much beyond the objects and the grasps.
+OBJECT_HEIGHT_MIN = 0.01
+FOCUS_MARGIN = 0.03
+#: ... and the objects' box spans these quantiles of their points (stray points left out).
+OBJECT_QUANTILES = (0.02, 0.98)
 
 
 def _mpl() -> Any:
@@ -135,9 +141,38 @@ def _view_from_camera(camera: Sequence[float], centre: np.ndarray) -> tuple[floa
     return math.degrees(math.atan2(d[2], math.hypot(d[0], d[1]))), math.degrees(math.atan2(d[1], d[0]))
 
 
-def _cube_limits(ax: Any, pts: np.ndarray) -> None:
+def _cube(pts: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre and half-extent of the cube the plot shows around ``pts`` ``(K, 3)``."""
     lo, hi = pts.min(axis=0), pts.max(axis=0)
-    centre, half = (lo + hi) / 2.0, max(float((hi - lo).max()) / 2.0, 1e-3) * 1.05
+    return (lo + hi) / 2.0, max(float((hi - lo).max()) / 2.0, 1e-3) * 1.05
+
+
+def objects_extent(
+    points: np.ndarray, segments: np.ndarray, table_height: float | None, margin: float = FOCUS_MARGIN
+) -> np.ndarray:
+    """Two corners ``(2, 3)`` of the box around the objects and the grasps, world frame, metres.
+
+    The objects are the points more than :data:`OBJECT_HEIGHT_MIN` above ``table_height``
+    (``None``: no points count, the grasps alone frame the picture), between the
+    :data:`OBJECT_QUANTILES` of their coordinates (stray points left out); the grasps are
+    their outlines' ends ``segments`` ``(G, S, 2, 3)``, all of them. The box reaches
+    ``margin`` beyond both. With neither objects nor grasps: the box around every point.
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    parts = [np.asarray(segments, dtype=np.float64).reshape(-1, 3)]
+    if table_height is not None:
+        objects = pts[pts[:, 2] > table_height + OBJECT_HEIGHT_MIN]
+        if len(objects):
+            parts.append(np.quantile(objects, OBJECT_QUANTILES, axis=0))
+    inside = np.concatenate(parts)
+    if not len(inside):
+        inside = pts if len(pts) else np.zeros((1, 3))
+        margin = 0.0
+    return np.stack([inside.min(axis=0) - margin, inside.max(axis=0) + margin])
+
+
+def _cube_limits(ax: Any, pts: np.ndarray) -> None:
+    centre, half = _cube(pts)
     ax.set_xlim(centre[0] - half, centre[0] + half)
     ax.set_ylim(centre[1] - half, centre[1] + half)
     ax.set_zlim(centre[2] - half, centre[2] + half)
@@ -155,6 +190,10 @@ def render_grasps(
     view: tuple[float, float] | None = None,
     camera: Sequence[float] | None = None,
     quality_range: tuple[float, float] | None = (0.0, 1.0),
+    focus: Literal["all", "objects"] = "all",
+    table_height: float | None = None,
+    color_range: tuple[float, float] | None = None,
+    color_label: str = "point value (grey: none)",
     size: tuple[int, int] = (900, 700),
     dpi: int = 100,
     max_points: int = 20_000,
@@ -174,6 +213,12 @@ def render_grasps(
         view: ``(elevation, azimuth)`` degrees; ``camera``: a position to look from
             (overrides ``view``); default :data:`DEFAULT_VIEW`.
         quality_range: colour range of the qualities; ``None``: their min and max.
+        focus: ``"all"``: frame every point and grasp; ``"objects"``: frame the objects
+            (the points above ``table_height``) and the grasps (:func:`objects_extent`),
+            leaving out the points beyond, so that a tabletop does not shrink them.
+        table_height: z of the table (metres), for ``focus="objects"``.
+        color_range, color_label: range (``None``: the values' min and max) and colour-bar
+            label of per-point values.
         size: pixels ``(width, height)`` at ``dpi``.
         max_points: larger clouds are thinned by a fixed stride.
         out: also write the PNG there.
@@ -196,10 +241,19 @@ def render_grasps(
     from mpl_toolkits.mplot3d.art3d import Line3DCollection
 
     ax = fig.add_axes((0.0, 0.1, 0.84, 0.82), projection="3d", computed_zorder=False)
-    keep = _thin(pts.shape[0], max_points)
-    shown = pts[keep]
     segments = gripper_segments(poses, widths, gripper) if len(poses) else np.zeros((0, 4, 2, 3))
-    extent = np.concatenate([shown, segments.reshape(-1, 3)]) if len(shown) or len(segments) else np.zeros((1, 3))
+    if focus == "objects":
+        extent = objects_extent(pts, segments, table_height)
+        centre, half = _cube(extent)
+        framed = np.flatnonzero((np.abs(pts - centre) <= half).all(axis=1))
+        keep = framed[_thin(len(framed), max_points)]
+        shown = pts[keep]
+    elif focus == "all":
+        keep = _thin(pts.shape[0], max_points)
+        shown = pts[keep]
+        extent = np.concatenate([shown, segments.reshape(-1, 3)]) if len(shown) or len(segments) else np.zeros((1, 3))
+    else:
+        raise ValueError(f"focus must be 'all' or 'objects', got {focus!r}")
     marker = float(np.clip(30_000.0 / max(len(shown), 1), 0.5, 6.0))
     if len(shown):
         if colors is None:
@@ -213,10 +267,11 @@ def render_grasps(
                 finite = np.isfinite(c)
                 ax.scatter(*shown[~finite].T, color="0.75", s=marker, linewidths=0, depthshade=False)
                 if finite.any():
-                    sc = ax.scatter(*shown[finite].T, c=c[finite], cmap=POINT_CMAP, s=marker, linewidths=0,
-                                    depthshade=False)
+                    lo, hi = color_range if color_range is not None else (None, None)
+                    sc = ax.scatter(*shown[finite].T, c=c[finite], cmap=POINT_CMAP, vmin=lo, vmax=hi, s=marker,
+                                    linewidths=0, depthshade=False)
                     cax = fig.add_axes((0.25, 0.06, 0.4, 0.018))
-                    fig.colorbar(sc, cax=cax, orientation="horizontal", label="point value (grey: none)")
+                    fig.colorbar(sc, cax=cax, orientation="horizontal", label=color_label)
             else:
                 ax.scatter(*shown.T, color=np.clip(c, 0.0, 1.0), s=marker, linewidths=0, depthshade=False)
     if len(segments):

@@ -156,11 +156,68 @@ def _detect(args: argparse.Namespace, **kwargs):
     return points, det, model
 
 
+def read_response(path: Path, cloud: Path | None = None) -> dict:
+    """A saved answer of ``POST /v1/grasps`` (its JSON, e.g. ``orbitgrasp-client detect
+    --json``) as what :func:`~orbitgrasp.model.render.render_grasps` draws.
+
+    Returns ``points`` ``(M, 3)`` (the answer's ``cloud_points``, else the file ``cloud``),
+    ``poses`` ``(G, 4, 4)``, ``qualities`` ``(G,)``, ``colors`` (the answer's
+    ``point_quality`` when it has one per point, else ``None``), ``table_height`` (the
+    answer's table, ``None`` without one) and ``model`` (its name and version).
+
+    Raises:
+        ValueError: the file is not such an answer, or it has no cloud and none is given.
+    """
+    from pydantic import ValidationError
+
+    from orbitgrasp_client import DetectResponse
+
+    try:
+        answer = DetectResponse.model_validate_json(Path(path).read_bytes())
+    except ValidationError as exc:
+        raise ValueError(f"{path}: not an answer of POST /v1/grasps: {exc.error_count()} problems, first: "
+                         f"{exc.errors()[0]['loc']}: {exc.errors()[0]['msg']}") from None
+    points = answer.cloud_points_array()
+    colors = answer.point_quality_array()
+    if points is None:
+        if cloud is None:
+            raise ValueError(f"{path} has no cloud_points (ask with return_point_quality): give the cloud too")
+        points = read_cloud(cloud)
+    if colors is not None and len(colors) != len(points):
+        colors = None
+    table = answer.table or {}
+    model = answer.model or {}
+    return {
+        "points": points,
+        "poses": answer.pose_matrices(),
+        "qualities": answer.qualities(),
+        "colors": colors,
+        "table_height": table.get("height"),
+        "model": f"{model.get('name', 'unknown model')} {model.get('version', '')}".strip(),
+    }
+
+
 def _render_grasps(args: argparse.Namespace) -> int:
     from orbitgrasp.model.render import render_grasps
 
+    cloud = args.cloud or args.cloud_file
+    if args.response is not None:
+        saved = read_response(args.response, cloud)
+        top = slice(None) if args.top is None else slice(args.top)
+        model = f"{saved['model']} (saved answer)"
+        render_grasps(saved["points"], saved["poses"][top], qualities=saved["qualities"][top],
+                      colors=saved["colors"], color_range=(0.0, 1.0), color_label="point quality (grey: none)",
+                      camera=args.camera, focus=args.focus,
+                      table_height=saved["table_height"], title=f"{args.response.name}: {model}", out=args.out)
+        print(f"wrote {args.out}: {len(saved['poses'][top])} grasps on {len(saved['points'])} points, {model}")
+        return 0
+    if cloud is None:
+        raise ValueError("give a cloud to detect on, or a saved answer with --response")
+    args.cloud = cloud
+    args.top = 20 if args.top is None else args.top
     _, det, model = _detect(args)
-    render_grasps(det.points, det.grasps, camera=args.camera, title=f"{args.cloud.name}: {model}", out=args.out)
+    render_grasps(det.points, det.grasps, camera=args.camera, focus=args.focus, table_height=det.table.height,
+                  title=f"{cloud.name}: {model}", out=args.out)
     print(f"wrote {args.out}: {len(det.grasps)} grasps on {len(det.points)} points, model {model}")
     return 0
 
@@ -204,17 +261,26 @@ def render_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="orbitgrasp render", description="Pictures of grasps as PNG.")
     sub = parser.add_subparsers(dest="what", required=True, metavar="WHAT")
 
-    def cloud_command(name: str, help_text: str) -> argparse.ArgumentParser:
+    def cloud_command(name: str, help_text: str, *, optional: bool = False) -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text)
-        p.add_argument("cloud", type=Path, help="point cloud, z-up, metres: .ply, .pcd, .npz (array points) or .npy (N x 3)")
+        p.add_argument("cloud", type=Path, nargs="?" if optional else None,
+                       help="point cloud, z-up, metres: .ply, .pcd, .npz (array points) or .npy (N x 3)")
         p.add_argument("--out", type=Path, required=True, help="PNG to write")
         p.add_argument("--model", type=Path, default=None, help="weights (.safetensors); default: the bundled model")
         p.add_argument("--camera", type=_vec3, default=None, metavar="X,Y,Z",
                        help="camera position: orients the normals and sets the view")
         return p
 
-    grasps = cloud_command("grasps", "the cloud with its best grasps, coloured by quality")
-    grasps.add_argument("--top", type=int, default=20, help="draw at most this many grasps (default 20)")
+    grasps = cloud_command("grasps", "the cloud with its best grasps, coloured by quality", optional=True)
+    grasps.add_argument("--top", type=int, default=None,
+                        help="draw at most this many grasps (default: 20 detected; all of a saved answer)")
+    grasps.add_argument("--response", type=Path, default=None, metavar="ANSWER.json",
+                        help="draw a saved answer of POST /v1/grasps instead of detecting (no model): its "
+                             "cloud_points, else the cloud given beside it")
+    grasps.add_argument("--cloud", dest="cloud_file", type=Path, default=None, metavar="CLOUD",
+                        help="the cloud of a --response without cloud_points (same as the positional cloud)")
+    grasps.add_argument("--focus", choices=["objects", "all"], default="objects",
+                        help="frame the objects above the table and the grasps (default), or every point")
     grasps.set_defaults(run=_render_grasps)
     sphere = cloud_command("sphere", "one point's quality on S^2 with its orbit and the chosen approach")
     sphere.add_argument("--point", type=int, default=None, metavar="INDEX",

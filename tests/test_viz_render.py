@@ -266,3 +266,76 @@ def test_render_cli_grasps_sphere_and_benchmark(tmp_path: Path, capsys) -> None:
     assert png_size((tmp_path / "b.png").read_bytes()) == (1100, 440)
     with pytest.raises(SystemExit):
         render_main(["grasps", str(tmp_path / "missing.npy"), "--out", str(tmp_path / "x.png")])
+
+
+def wide_tabletop() -> np.ndarray:
+    """A 2 m table (z = 0) with a 6 cm box on it at (0.15, 0.15)."""
+    g = np.linspace(-1.0, 1.0, 121)
+    table = np.stack(np.meshgrid(g, g, [0.0]), -1).reshape(-1, 3)
+    b = np.linspace(0.12, 0.18, 13)
+    top = np.stack(np.meshgrid(b, b, [0.06]), -1).reshape(-1, 3)
+    side = np.stack(np.meshgrid(b, [0.12], np.linspace(0.0, 0.06, 13)), -1).reshape(-1, 3)
+    return np.concatenate([table, top, side])
+
+
+def test_focus_on_objects_frames_the_box_and_the_grasps_not_the_table() -> None:
+    from orbitgrasp.model.render import objects_extent
+
+    cloud = wide_tabletop()
+    poses = np.stack([top_down(0.15, 0.15, 0.08)])
+    segments = gripper_segments(poses)
+    lo, hi = objects_extent(cloud, segments, table_height=0.0)
+    assert np.all(lo[:2] > 0.05) and np.all(hi[:2] < 0.25)  # around the box, not the 2 m table
+    assert hi[2] >= 0.08 + PANDA.tcp_to_hand_origin  # the whole hand outline
+    lo_g, hi_g = objects_extent(cloud, segments, table_height=None)  # no table: the grasps alone
+    assert np.all(hi_g - lo_g < 0.25)
+    lo_a, hi_a = objects_extent(cloud, np.zeros((0, 4, 2, 3)), table_height=None)  # nothing: every point
+    np.testing.assert_allclose([lo_a, hi_a], [cloud.min(0), cloud.max(0)])
+    # In the picture the grasp (drawn red without qualities) grows from a speck on the table.
+    size = (480, 360)
+    all_view = pixels(render_grasps(cloud, poses, size=size, view=(35, -60)))
+    focused = pixels(render_grasps(cloud, poses, size=size, view=(35, -60), focus="objects", table_height=0.0))
+    red_all, red_focused = (((img[..., 0] > 0.6) & (img[..., 1:] < 0.35).all(-1)).sum() for img in (all_view, focused))
+    assert red_focused > 5 * red_all
+    with pytest.raises(ValueError, match="focus"):
+        render_grasps(cloud, poses, focus="table")
+
+
+def saved_answer(cloud: np.ndarray | None, qualities=(0.9, 0.6)) -> dict:
+    """An answer of POST /v1/grasps as the client saves it (orbitgrasp-client detect --json)."""
+    poses = [top_down(0.15, 0.15, 0.08), top_down(0.14, 0.16, 0.08)]
+    grasps = [{"pose": p.tolist(), "position": p[:3, 3].tolist(), "quaternion_xyzw": [0, 0, 0, 1], "width": 0.08,
+               "object_width": 0.06, "quality": q, "contact": p[:3, 3].tolist(), "normal": [1.0, 0.0, 0.0]}
+              for p, q in zip(poses, qualities)]
+    answer = {"grasps": grasps, "table": {"height": 0.0, "source": "given"},
+              "model": {"name": "orbitgrasp-cpu-l2m2", "version": "1", "trained": True}, "request_id": "r"}
+    if cloud is not None:
+        answer["cloud_points"] = cloud.tolist()
+        answer["point_quality"] = [None if p[2] < 0.01 else 0.8 for p in cloud]
+    return answer
+
+
+def test_render_cli_draws_a_saved_answer_without_a_model(tmp_path: Path, monkeypatch, capsys) -> None:
+    import orbitgrasp.model.default
+
+    def no_model(*args, **kwargs):
+        raise AssertionError("a saved answer is drawn without loading a model")
+
+    monkeypatch.setattr(orbitgrasp.model.default, "load_detector", no_model)
+    cloud = wide_tabletop()
+    (tmp_path / "with.json").write_text(json.dumps(saved_answer(cloud)))
+    assert render_main(["grasps", "--response", str(tmp_path / "with.json"), "--out", str(tmp_path / "a.png")]) == 0
+    assert "2 grasps on" in capsys.readouterr().out and png_size((tmp_path / "a.png").read_bytes()) == (900, 700)
+    # Without cloud_points the cloud comes beside it; --top draws the best ones.
+    (tmp_path / "bare.json").write_text(json.dumps(saved_answer(None)))
+    np.save(tmp_path / "cloud.npy", cloud.astype(np.float32))
+    assert render_main(["grasps", "--response", str(tmp_path / "bare.json"), "--cloud", str(tmp_path / "cloud.npy"),
+                        "--top", "1", "--out", str(tmp_path / "b.png")]) == 0
+    assert "1 grasps on" in capsys.readouterr().out
+    with pytest.raises(SystemExit):  # no cloud anywhere
+        render_main(["grasps", "--response", str(tmp_path / "bare.json"), "--out", str(tmp_path / "c.png")])
+    assert "cloud_points" in capsys.readouterr().err
+    (tmp_path / "other.json").write_text(json.dumps({"points": [[0, 0, 0]]}))
+    with pytest.raises(SystemExit):
+        render_main(["grasps", "--response", str(tmp_path / "other.json"), "--out", str(tmp_path / "d.png")])
+    assert "not an answer" in capsys.readouterr().err
