@@ -11,9 +11,9 @@ Frames (see :mod:`orbitgrasp.model.grasp` for the hand frame): the URDF link fra
 the hand sits at the flange, z along the approach; the fingers slide along +-y (the
 Panda's from ``z = 0.0584``); the tool centre point (TCP) is ``spec.tcp_to_hand_origin``
 ahead of the flange along z (0.1025 m for the Panda, 1 cm behind the fingertips; 0.15 m
-for the 2F-85). PyBullet reports
-the centre-of-mass frame (4 cm ahead of the flange); :class:`~.bullet.World` converts, so
-everything here speaks of link frames and TCPs.
+for the 2F-85). PyBullet reports the centre-of-mass frame (4 cm ahead of the flange for
+the Panda); :class:`~.bullet.World` converts, so everything here speaks of link frames
+and TCPs.
 
 The fingers are coupled by a gear constraint and both are driven (URDF mimic joints are
 not enforced by PyBullet). The hand floats: a fixed constraint to the world, retargeted
