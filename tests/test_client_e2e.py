@@ -200,7 +200,7 @@ def test_ur5_example_prints_movel_waypoints(server_url, tmp_path):
                           "0,0,0.15,0,0,-1.5708"], capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     moves = [line for line in run.stdout.splitlines() if line.startswith("movel(p[")]
-    assert len(moves) == 3 and "# pre-grasp" in moves[0] and "# retreat" in moves[2]
+    assert len(moves) == 4 and "# pre-grasp" in moves[0] and "# retreat" in moves[3]  # pre-grasp, grasp, lift, retreat
     # offline, from a saved answer
     saved = tmp_path / "saved.json"
     points, camera = _synthetic_box()
@@ -210,7 +210,7 @@ def test_ur5_example_prints_movel_waypoints(server_url, tmp_path):
     offline = subprocess.run([sys.executable, str(EXAMPLE), "--response", str(saved)],
                              capture_output=True, text=True, timeout=120)
     assert offline.returncode == 0, offline.stderr
-    assert sum(line.startswith("movel(p[") for line in offline.stdout.splitlines()) == 3
+    assert sum(line.startswith("movel(p[") for line in offline.stdout.splitlines()) == 4
 
 
 def test_the_benchmark_s_http_planner_sends_float32_bodies():
