@@ -249,3 +249,25 @@ def test_cli_takes_a_negative_camera_and_ignores_unoriented_normals(server_url, 
     ignored = subprocess.run([*command, "--ignore-normals"], capture_output=True, text=True, timeout=300)
     assert ignored.returncode == 0 and ignored.stderr == "", ignored.stderr
     assert "quality" in ignored.stdout.splitlines()[1]
+
+
+def test_a_client_that_gives_up_stops_the_service_s_work(server_url):
+    import time
+
+    from orbitgrasp.model.synthetic import synthetic_depth_scene
+    from orbitgrasp_client import APITimeoutError
+
+    def rejected() -> float:
+        text = httpx.get(f"{server_url}/metrics", timeout=10).text
+        return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
+                   if line.startswith("orbitgrasp_rejected_total{") and ('"deadline"' in line or '"client_gone"' in line))
+
+    scene = synthetic_depth_scene(seed=1)
+    before = rejected()
+    with OrbitGraspClient(base_url=server_url, timeout=0.5, max_retries=0) as c:
+        with pytest.raises(APITimeoutError):  # 16 neighbourhoods take seconds on a CPU
+            c.detect(_subsample(scene.points, 20000), camera_position=scene.camera_position, num_centers=16)
+    deadline = time.monotonic() + 60
+    while rejected() <= before and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert rejected() > before  # abandoned (the X-Request-Timeout deadline or the closed connection)
