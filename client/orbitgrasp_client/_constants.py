@@ -1,8 +1,9 @@
 """Every default of the client, in one place."""
 
 DEFAULT_BASE_URL = "http://127.0.0.1:8000"
-#: Seconds per request (connect, send, wait for the answer). A detection of a 20k-point cloud
-#: takes about 1 s on a CPU; a whole 640 x 480 frame (up to 300k points) takes much longer.
+#: Seconds per request (connect, send, wait for the answer). A whole 640 x 480 frame (300k
+#: points) took 9 s with the default options on a 2-core CPU, and the cost grows with
+#: num_centers (one network forward per neighbourhood): 120 s leaves room for both.
 DEFAULT_TIMEOUT_S = 120.0
 #: Header that tells the service how long the client waits (it stops working after that).
 TIMEOUT_HEADER = "X-Request-Timeout"
