@@ -37,6 +37,9 @@ def benchmark_parser() -> argparse.ArgumentParser:
         description="Clutter-removal benchmark in PyBullet (VGN protocol): GSR and DR per run.",
     )
     _scene_arguments(p, "test")
+    p.add_argument("--split", choices=["test", "train"], default="test",
+                   help="object split: 'train' for validation scenes (tune here; seeds disjoint from datagen's), "
+                   "'test' (default) for reported numbers only")
     p.add_argument("--rounds", type=int, default=100, help="rounds per run (default 100)")
     p.add_argument("--runs", type=int, default=1, help="independent runs (default 1; the protocol uses 5)")
     p.add_argument("--gripper", choices=sorted(GRIPPERS), default="panda",
@@ -46,9 +49,12 @@ def benchmark_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", choices=["orbitgrasp", "edgegrasp"], default="orbitgrasp",
                    help="single-view camera distribution")
     p.add_argument("--noise", type=float, default=0.0005, help="point noise std (m), default 0.0005")
-    p.add_argument("--workers", type=int, default=1, help="parallel processes over runs")
+    p.add_argument("--workers", type=int, default=None,
+                   help="parallel processes over rounds (default: all cores; results do not depend on it)")
     p.add_argument("--gui", action="store_true", help="watch in the PyBullet GUI (needs a display)")
-    p.add_argument("--out", type=Path, default=None, help="folder for summary.json, rounds.csv, grasps.csv")
+    p.add_argument("--out", type=Path, default=None,
+                   help="folder for config.json, rounds.csv, grasps.csv, timing.csv, summary.json; "
+                   "rerunning with the same folder resumes")
     p.add_argument("--save-images", action="store_true",
                    help="also draw each attempt into <out>/images/ (off by default; needs --out)")
     p.add_argument("--no-progress", action="store_true")
@@ -93,12 +99,17 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
 
 
 def benchmark_main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["compare"]:
+        from .compare import compare_main
+
+        return compare_main(argv[1:])
     parser = benchmark_parser()
     args = parser.parse_args(argv)
     if args.save_images and args.out is None:
         parser.error("--save-images needs --out")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from .benchmark import BenchmarkConfig, run_benchmark
+    from .benchmark import BenchmarkConfig, default_workers, run_benchmark
 
     config = BenchmarkConfig(
         scene=args.scene,
@@ -106,6 +117,7 @@ def benchmark_main(argv: Sequence[str] | None = None) -> int:
         rounds=args.rounds,
         runs=args.runs,
         seed=args.seed,
+        split=args.split,
         objects=str(args.objects) if args.objects is not None else None,
         hand=args.hand,
         gripper=args.gripper,
@@ -118,8 +130,12 @@ def benchmark_main(argv: Sequence[str] | None = None) -> int:
         options = _planner_options(args, parser)
     except ValueError as e:
         parser.error(str(e))
-    summary = run_benchmark(config, args.planner, out=args.out, workers=args.workers,
-                            progress=not args.no_progress, planner_options=options)
+    workers = default_workers() if args.workers is None else args.workers
+    try:
+        summary = run_benchmark(config, args.planner, out=args.out, workers=workers,
+                                progress=not args.no_progress, planner_options=options)
+    except ValueError as e:  # e.g. an --out folder that holds other settings
+        parser.error(str(e))
     print(
         f"{args.scene}/{args.view} planner={args.planner} gripper={args.gripper}: "
         f"GSR {100 * summary.gsr['mean']:.1f} ± {100 * summary.gsr['std']:.1f} %, "

@@ -13,6 +13,7 @@ from orbitgrasp.simulator.benchmark import (
     BenchmarkConfig,
     RoundRecord,
     RunResult,
+    TimingRecord,
     run_benchmark,
     summarize,
 )
@@ -20,27 +21,29 @@ from orbitgrasp.simulator.cli import benchmark_main
 
 
 def _attempt(run: int, rnd: int, i: int, outcome: str) -> AttemptRecord:
-    return AttemptRecord(run, rnd, i, outcome, 0.9, 10.0, 0.1, 0.1, 0.1, 0.08, "", 5, 100, 0.1, 0.1, 0.1)
+    return AttemptRecord(run, rnd, i, outcome, 0.9, 10.0, 0.1, 0.1, 0.1, 0.08, "", 5, 100)
 
 
 def test_gsr_and_dr_are_pooled_per_run_then_averaged() -> None:
     # Run 0: 2 rounds; 5 placed + 4 placed; 4 + 2 removed; 6 + 4 attempts.
     run0 = RunResult(
         0,
-        [RoundRecord(0, 0, 5, 4, 6, 4, "failures", 1.0), RoundRecord(0, 1, 4, 2, 4, 2, "failures", 1.0)],
+        [RoundRecord(0, 0, 5, 4, 6, 4, "failures"), RoundRecord(0, 1, 4, 2, 4, 2, "failures")],
         [_attempt(0, 0, i, "success" if i < 4 else "dropped") for i in range(6)]
         + [_attempt(0, 1, i, "success" if i < 2 else "collision_pregrasp") for i in range(4)],
     )
     # Run 1: one round, all 5 cleared in 5 attempts, then a "no_grasp" row that is not an attempt.
     run1 = RunResult(
         1,
-        [RoundRecord(1, 0, 5, 5, 5, 5, "cleared", 2.0)],
+        [RoundRecord(1, 0, 5, 5, 5, 5, "cleared")],
         [_attempt(1, 0, i, "success") for i in range(5)],
     )
-    s = summarize([run0, run1], BenchmarkConfig(rounds=2, runs=2), "baseline")
+    timing = [TimingRecord(0, 0, -1, 1.0), TimingRecord(0, 1, -1, 1.0), TimingRecord(1, 0, -1, 2.0),
+              TimingRecord(1, 0, 0, 0.5)]  # attempt rows do not add to the round seconds
+    s = summarize([run0, run1], BenchmarkConfig(rounds=2, runs=2), "baseline", timing)
     assert run0.gsr == pytest.approx(6 / 10) and run0.dr == pytest.approx(6 / 9)
     assert s.gsr["runs"] == pytest.approx([0.6, 1.0])
-    assert s.gsr["mean"] == pytest.approx(0.8) and s.gsr["std"] == pytest.approx(0.2)
+    assert s.gsr["mean"] == pytest.approx(0.8) and s.gsr["std"] == pytest.approx(0.2 * 2**0.5)  # sample std
     assert s.dr["mean"] == pytest.approx((6 / 9 + 1.0) / 2)
     assert s.attempts == 15 and s.rounds == 3
     assert s.failure_reasons == {"collision_pregrasp": 2, "dropped": 2, "success": 11}
@@ -71,10 +74,10 @@ def test_one_round_with_the_baseline_end_to_end_is_reproducible(tmp_path: Path) 
     b = run_benchmark(config, "baseline", out=tmp_path / "b", progress=False)
     assert a.rounds == 1 and a.attempts >= 1
     assert 0.0 <= a.gsr["mean"] <= 1.0 and 0.0 <= a.dr["mean"] <= 1.0
-    # Same seed, same planner: the same grasps and outcomes (timings aside).
+    # Same seed, same planner: the same grasps and outcomes (timings are in timing.csv).
     rows = [list(csv.DictReader((tmp_path / d / "grasps.csv").open())) for d in ("a", "b")]
-    strip = [[{k: v for k, v in r.items() if not k.endswith("_s")} for r in rs] for rs in rows]
-    assert strip[0] == strip[1]
+    assert rows[0] == rows[1]
+    assert (tmp_path / "a" / "grasps.csv").read_bytes() == (tmp_path / "b" / "grasps.csv").read_bytes()
     assert (a.gsr, a.dr) == (b.gsr, b.dr)
     summary = json.loads((tmp_path / "a" / "summary.json").read_text())
     assert set(summary["gsr"]) == {"mean", "std", "runs"} and set(summary["dr"]) == {"mean", "std", "runs"}
@@ -82,6 +85,8 @@ def test_one_round_with_the_baseline_end_to_end_is_reproducible(tmp_path: Path) 
     assert len(rounds) == 1 and int(rounds[0]["successes"]) <= int(rounds[0]["attempts"])
     for r in rows[0]:
         assert r["outcome"] in {"success", "collision_pregrasp", "nothing_grasped", "dropped", "table", "no_grasp"}
+    timing = list(csv.DictReader((tmp_path / "a" / "timing.csv").open()))
+    assert [t for t in timing if t["attempt"] == "-1"] and all(float(t["seconds"]) >= 0 for t in timing)
 
 
 def test_cli_pile_round_with_shared_objects_and_multi_view(tmp_path: Path, shared_objects: Path, capsys) -> None:

@@ -1,0 +1,213 @@
+"""Paired comparison of benchmark folders: ``orbitgrasp benchmark compare DIR_A DIR_B ...``.
+
+Every folder is one planner's benchmark (its ``config.json``, ``rounds.csv``,
+``grasps.csv``). Per planner: GSR and DR as mean +- sample std over runs, a bootstrap 95 %
+confidence interval over rounds (rounds resampled with replacement, GSR and DR pooled
+over the resample), and the attempts per outcome (closed on nothing, pregrasp collision,
+slipped, ...; ``no_grasp``: rounds ended with nothing offered). For each pair of folders
+with the same scenes (same benchmark settings but for the planner's), the per-round
+paired difference: the rounds both ran, resampled together, so that the scene-to-scene
+spread cancels; a CI that excludes zero is a difference the rounds support.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .benchmark import AttemptRecord, RoundRecord, _read_rows
+
+__all__ = ["Folder", "bootstrap_ci", "compare_main", "load", "paired_difference", "report"]
+
+#: Benchmark settings that must agree for two folders' rounds to be the same scenes.
+_PAIRED_KEYS = ("scene", "view", "seed", "split", "objects", "objects_per_round", "noise_std", "camera", "gripper")
+
+
+@dataclass
+class Folder:
+    """One benchmark folder, read back."""
+
+    path: Path
+    label: str
+    benchmark: dict
+    rounds: list[RoundRecord]
+    attempts: list[AttemptRecord]
+
+    def per_round(self) -> dict[tuple[int, int], np.ndarray]:
+        """``(run, round) -> [successes, attempts, removed, placed]``."""
+        return {(r.run, r.round): np.array([r.successes, r.attempts, r.removed, r.placed], float) for r in self.rounds}
+
+    def runs(self) -> dict[int, np.ndarray]:
+        out: dict[int, np.ndarray] = {}
+        for (run, _), v in self.per_round().items():
+            out[run] = out.get(run, np.zeros(4)) + v
+        return out
+
+
+def load(path: Path) -> Folder:
+    config = json.loads((path / "config.json").read_text())
+    planner = str(config.get("planner", path.name))
+    return Folder(path, f"{path.name} ({planner})", config.get("benchmark", {}),
+                  _read_rows(path / "rounds.csv", RoundRecord), _read_rows(path / "grasps.csv", AttemptRecord))
+
+
+def _rates(totals: np.ndarray) -> tuple[float, float]:
+    """(GSR, DR) of summed ``[successes, attempts, removed, placed]`` rows."""
+    s, a, r, p = totals
+    return (s / a if a else 0.0, r / p if p else 0.0)
+
+
+def bootstrap_ci(rows: np.ndarray, *, resamples: int = 2000, seed: int = 0, level: float = 0.95) -> np.ndarray:
+    """``[[gsr_lo, gsr_hi], [dr_lo, dr_hi]]`` of pooled rates over rounds resampled with
+    replacement (``rows``: ``(R, 4)`` per-round ``[successes, attempts, removed, placed]``)."""
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, len(rows), size=(resamples, len(rows)))
+    sums = rows[picks].sum(axis=1)  # (B, 4)
+    gsr = np.divide(sums[:, 0], sums[:, 1], out=np.zeros(resamples), where=sums[:, 1] > 0)
+    dr = np.divide(sums[:, 2], sums[:, 3], out=np.zeros(resamples), where=sums[:, 3] > 0)
+    q = [(1 - level) / 2, 1 - (1 - level) / 2]
+    return np.array([np.quantile(gsr, q), np.quantile(dr, q)])
+
+
+def paired_difference(a: Folder, b: Folder, *, resamples: int = 2000, seed: int = 0) -> dict:
+    """``a - b`` in GSR and DR over the rounds both ran: the point estimate and the paired
+    bootstrap 95 % CI (the same rounds resampled for both)."""
+    ra, rb = a.per_round(), b.per_round()
+    keys = sorted(set(ra) & set(rb))
+    if not keys:
+        raise ValueError(f"{a.path} and {b.path} share no rounds")
+    xa = np.stack([ra[k] for k in keys])
+    xb = np.stack([rb[k] for k in keys])
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, len(keys), size=(resamples, len(keys)))
+
+    def pooled(x: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        s = x[idx].sum(axis=-2)
+        gsr = np.divide(s[..., 0], s[..., 1], out=np.zeros(s.shape[:-1]), where=s[..., 1] > 0)
+        dr = np.divide(s[..., 2], s[..., 3], out=np.zeros(s.shape[:-1]), where=s[..., 3] > 0)
+        return np.stack([gsr, dr], axis=-1)
+
+    diff = pooled(xa, picks) - pooled(xb, picks)
+    point = np.array(_rates(xa.sum(0))) - np.array(_rates(xb.sum(0)))
+    ci = np.quantile(diff, [0.025, 0.975], axis=0).T  # (2, 2)
+    return {"rounds": len(keys), "gsr": float(point[0]), "gsr_ci": ci[0].tolist(),
+            "dr": float(point[1]), "dr_ci": ci[1].tolist()}
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    arr = np.asarray(values, float)
+    return float(arr.mean()), float(arr.std(ddof=1)) if arr.size > 1 else 0.0
+
+
+def _paired(a: Folder, b: Folder) -> bool:
+    return all(a.benchmark.get(k) == b.benchmark.get(k) for k in _PAIRED_KEYS)
+
+
+def report(folders: Sequence[Folder], *, resamples: int = 2000) -> dict:
+    """Everything :func:`compare_main` prints, as a dict (``--json``)."""
+    planners = []
+    for f in folders:
+        runs = f.runs()
+        gsr = [_rates(v)[0] for v in runs.values()]
+        dr = [_rates(v)[1] for v in runs.values()]
+        rows = np.stack(list(f.per_round().values())) if f.rounds else np.zeros((1, 4))
+        ci = bootstrap_ci(rows, resamples=resamples)
+        planners.append({
+            "label": f.label, "path": str(f.path), "runs": len(runs), "rounds": len(f.rounds),
+            "attempts": int(sum(r.attempts for r in f.rounds)),
+            "gsr": _mean_std(gsr), "gsr_ci": ci[0].tolist(), "dr": _mean_std(dr), "dr_ci": ci[1].tolist(),
+            "outcomes": dict(sorted(Counter(a.outcome for a in f.attempts).items())),
+        })
+    pairs = []
+    for i in range(len(folders)):
+        for j in range(i + 1, len(folders)):
+            a, b = folders[i], folders[j]
+            entry = {"a": a.label, "b": b.label, "paired": _paired(a, b)}
+            if entry["paired"]:
+                entry.update(paired_difference(a, b, resamples=resamples))
+            pairs.append(entry)
+    return {"planners": planners, "pairs": pairs}
+
+
+def _pct(x: float) -> str:
+    return f"{100 * x:5.1f}"
+
+
+def _print(rep: dict) -> None:
+    print(f"{'planner':40s} {'runs':>4} {'rounds':>6} {'GSR % (±std)':>14} {'95% CI':>13} "
+          f"{'DR % (±std)':>14} {'95% CI':>13}")
+    for p in rep["planners"]:
+        (g, gs), (d, ds) = p["gsr"], p["dr"]
+        print(f"{p['label'][:40]:40s} {p['runs']:4d} {p['rounds']:6d} {_pct(g)} ± {_pct(gs).strip():>5} "
+              f"[{_pct(p['gsr_ci'][0])},{_pct(p['gsr_ci'][1])}] {_pct(d)} ± {_pct(ds).strip():>5} "
+              f"[{_pct(p['dr_ci'][0])},{_pct(p['dr_ci'][1])}]")
+    kinds = sorted({k for p in rep["planners"] for k in p["outcomes"]})
+    print("\nattempts per outcome")
+    print(f"{'planner':40s} " + " ".join(f"{k[:18]:>18}" for k in kinds))
+    for p in rep["planners"]:
+        print(f"{p['label'][:40]:40s} " + " ".join(f"{p['outcomes'].get(k, 0):18d}" for k in kinds))
+    if rep["pairs"]:
+        print("\npaired differences (a - b, percentage points, over the rounds both ran)")
+    for e in rep["pairs"]:
+        if not e["paired"]:
+            print(f"{e['a']} vs {e['b']}: not the same scenes (benchmark settings differ): no paired difference")
+            continue
+        def fmt(v: float, ci: list[float]) -> str:
+            mark = " *" if ci[0] > 0 or ci[1] < 0 else ""
+            return f"{100 * v:+.1f} [{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]{mark}"
+
+        print(f"{e['a']} - {e['b']} ({e['rounds']} rounds): GSR {fmt(e['gsr'], e['gsr_ci'])}, "
+              f"DR {fmt(e['dr'], e['dr_ci'])}")
+    if any(e.get("paired") for e in rep["pairs"]):
+        print("(* the 95% CI excludes zero)")
+
+
+def _png(rep: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 0.6 * len(rep["planners"]) + 1.8), sharey=True)
+    labels = [p["label"] for p in rep["planners"]]
+    y = np.arange(len(labels))
+    for ax, metric in zip(axes, ("gsr", "dr")):
+        means = np.array([100 * p[metric][0] for p in rep["planners"]])
+        lo = np.array([100 * p[f"{metric}_ci"][0] for p in rep["planners"]])
+        hi = np.array([100 * p[f"{metric}_ci"][1] for p in rep["planners"]])
+        ax.errorbar(means, y, xerr=[means - lo, hi - means], fmt="o", capsize=4)
+        ax.set_xlim(max(0.0, lo.min() - 5.0), min(100.5, max(hi.max(), means.max()) + 2.0))
+        ax.set_xlabel(f"{metric.upper()} % (bootstrap 95% CI over rounds)")
+        ax.grid(axis="x", alpha=0.3)
+    axes[0].set_yticks(y, labels)
+    axes[0].invert_yaxis()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def compare_main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="orbitgrasp benchmark compare", description=__doc__.split("\n\n")[0])
+    p.add_argument("folders", nargs="+", type=Path, help="benchmark output folders (--out of each run)")
+    p.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    p.add_argument("--png", type=Path, default=None, help="also draw the rates with their CIs into this PNG")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    args = p.parse_args(argv)
+    for f in args.folders:
+        if not (f / "rounds.csv").is_file() or not (f / "config.json").is_file():
+            p.error(f"{f}: not a benchmark folder (no rounds.csv / config.json)")
+    rep = report([load(f) for f in args.folders], resamples=args.resamples)
+    if args.json:
+        print(json.dumps(rep, indent=2))
+    else:
+        _print(rep)
+    if args.png is not None:
+        _png(rep, args.png)
+    return 0 if all(not math.isnan(pl["gsr"][0]) for pl in rep["planners"]) else 1
