@@ -55,7 +55,9 @@ class Settings(BaseSettings):
 
     # --- limits
     max_body_bytes: int = Field(32 * 1024 * 1024, ge=1024, description="larger request bodies get 413")
-    max_points: int = Field(300_000, ge=1, description="clouds with more points get 422")
+    max_points: int = Field(
+        400_000, ge=1, description="clouds with more points get 422 (a whole 640 x 480 frame is 307,200)"
+    )
     body_timeout_s: float = Field(30.0, gt=0, description="a body not received within this gets 408")
     header_timeout_s: float = Field(
         10.0, gt=0, description="a connection that has not sent a request's complete headers within this is closed"

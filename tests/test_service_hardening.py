@@ -126,11 +126,11 @@ def test_json_numbers_are_strict_and_invalid_json_names_the_body(server):
 
 def test_an_oversized_json_cloud_is_refused_before_it_is_parsed(server):
     url, _ = server
-    n = 4_000_000  # 32 MB of JSON, under the body limit, 13x the point limit
+    n = 4_000_000  # 32 MB of JSON, under the body limit, 10x the point limit
     body = b'{"points": [' + b"[0,0,0]," * (n - 1) + b"[0,0,0]]}"
     r = httpx.post(f"{url}/v1/grasps", content=body, headers={"content-type": "application/json"}, timeout=60)
     assert r.status_code == 422, r.text
-    assert r.json()["field"] == "points" and "300000" in r.json()["detail"] and "max_points" in r.json()["detail"]
+    assert r.json()["field"] == "points" and "400000" in r.json()["detail"] and "max_points" in r.json()["detail"]
     assert httpx.get(f"{url}/healthz").status_code == 200
 
 
