@@ -6,6 +6,12 @@ planner finds nothing, or raises): observe (a new random camera per attempt, or 
 fixed cameras), plan, execute the best grasp, remove the held body and anything that left
 the workspace, wait for the rest to settle.
 
+Two perception protocols: ``orbitgrasp`` (the default: back-projected depth with 0.5 mm
+point noise, the OrbitGrasp camera) and ``vgn`` (VGN / EdgeGrasp: 0.8 mm depth noise, the
+depth fused into a TSDF of 180 voxels over 0.3 m, its surface cropped to x, y in
+[0.02, 0.28] and z >= 0.055, their camera distribution, and up to 3 new views in a row
+when nothing is found: ``review`` rows, which are not attempts; :mod:`.tsdf`).
+
 Metrics, pooled per run: GSR = successful grasps / attempts; DR = objects removed by
 grasps / objects placed; mean and sample standard deviation over runs.
 
@@ -58,6 +64,7 @@ from .objects import ObjectSet, resolve
 from .plan_types import GraspPlanner
 from .planners import make_planner
 from .scene import TABLE_HEIGHT, Scene
+from .tsdf import observe_tsdf
 
 __all__ = [
     "SPLITS",
@@ -79,6 +86,8 @@ log = logging.getLogger(__name__)
 
 #: Object splits: ``test`` for reported numbers, ``train`` for tuning (validation scenes).
 SPLITS = ("test", "train")
+#: Perception protocols: OrbitGrasp's back-projected depth, or VGN / EdgeGrasp's TSDF.
+PROTOCOLS = ("orbitgrasp", "vgn")
 #: Seed words that keep the splits' streams apart (data generation seeds ``[seed, i]``).
 _SPLIT_WORD = {"test": 0x7E57, "train": 0x7A11}
 #: One generator per kind of randomness in a round.
@@ -103,6 +112,10 @@ class BenchmarkConfig:
     max_attempts_per_round: int = 20
     noise_std: float = 0.0005
     camera: str = "orbitgrasp"  # "orbitgrasp" or "edgegrasp" single-view distribution
+    # perception: "orbitgrasp" (back-projected depth with point noise) or "vgn" (depth noise,
+    # TSDF fusion, the VGN crop, and up to `reviews` new views when nothing is found)
+    protocol: str = "orbitgrasp"
+    reviews: int | None = None  # None: 3 with the vgn protocol, else 0
     gui: bool = False  # show the PyBullet GUI (one run at a time)
     save_images: bool = False  # draw each attempt into <out>/images (figures.save_attempt_image)
     execution: ExecutionConfig = field(default_factory=ExecutionConfig)
@@ -112,12 +125,23 @@ class BenchmarkConfig:
             raise ValueError(f"scene must be 'pile' or 'packed', got {self.scene!r}")
         if self.view not in ("single", "multi"):
             raise ValueError(f"view must be 'single' or 'multi', got {self.view!r}")
+        if self.protocol not in PROTOCOLS:
+            raise ValueError(f"protocol must be one of {', '.join(PROTOCOLS)}, got {self.protocol!r}")
+        if self.reviews is not None and self.reviews < 0:
+            raise ValueError(f"reviews must be >= 0, got {self.reviews}")
         if self.split not in SPLITS:
             raise ValueError(f"split must be 'test' or 'train', got {self.split!r}")
         if self.rounds < 1 or self.runs < 1:
             raise ValueError("rounds and runs must be >= 1")
         if self.gripper not in GRIPPERS:
             raise ValueError(f"gripper must be one of {', '.join(sorted(GRIPPERS))}, got {self.gripper!r}")
+
+    @property
+    def max_reviews(self) -> int:
+        """New views a planner gets, in a row, when it finds nothing (they are not attempts)."""
+        if self.reviews is not None:
+            return self.reviews
+        return 3 if self.protocol == "vgn" else 0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -134,8 +158,8 @@ class AttemptRecord:
 
     run: int
     round: int
-    attempt: int
-    outcome: str  # GraspOutcome value, "no_grasp" (the planner found none) or "planner_error"
+    attempt: int  # the row's index within its round
+    outcome: str  # GraspOutcome value, "no_grasp" (nothing found), "review" (nothing found, a new view), "planner_error"
     quality: float
     approach_angle_deg: float  # from straight down
     x: float
@@ -229,7 +253,7 @@ def summarize(
     results: list[RunResult], config: BenchmarkConfig, planner: str, timing: Sequence[TimingRecord] = ()
 ) -> Summary:
     """Pool per run, then mean +- sample std over runs (0 for one run); seconds from ``timing``."""
-    attempts = [a for r in results for a in r.attempts if a.outcome not in ("no_grasp", "planner_error")]
+    attempts = [a for r in results for a in r.attempts if a.outcome not in _NOT_ATTEMPTS]
     rounds = [rd for r in results for rd in r.rounds]
     reasons: dict[str, int] = {}
     for a in (a for r in results for a in r.attempts):
@@ -246,6 +270,10 @@ def summarize(
         config=config.to_dict(),
         planner=planner,
     )
+
+
+#: Rows of grasps.csv that are not grasp attempts.
+_NOT_ATTEMPTS = ("no_grasp", "review", "planner_error")
 
 
 def _approach_angle_deg(rotation: np.ndarray) -> float:
@@ -299,8 +327,9 @@ def run_round(
     hand = Hand(world, bench.spec, urdf=bench.hand_urdf)
     static = {scene.table}
     placed = len(scene.object_bodies())
-    removed = successes = n_attempts = failures_in_row = 0
+    removed = successes = n_attempts = failures_in_row = reviews = rows = 0
     end = "cleared"
+    perceive = observe_tsdf if config.protocol == "vgn" else observe
     while scene.object_bodies():
         if failures_in_row >= config.max_consecutive_failures:
             end = "failures"
@@ -310,28 +339,35 @@ def run_round(
             break
         t0 = time.perf_counter()
         cameras = [random_view(camera_rng, kind=config.camera)] if config.view == "single" else multi_view()
-        obs = observe(world, cameras, noise_std=config.noise_std, rng=noise_rng)
+        obs = perceive(world, cameras, noise_std=config.noise_std, rng=noise_rng)
         cam = obs.camera_positions[0] if len(cameras) == 1 else obs.camera_positions[obs.view_index]
         t1 = time.perf_counter()
         try:
             result = planner.plan(obs.points, cam, table_height=TABLE_HEIGHT) if len(obs.points) else None
         except Exception:  # a bug, an HTTP 5xx, a lost connection: an error, never "nothing to plan"
             error = traceback.format_exc()
-            attempts.append(AttemptRecord(run, rnd, n_attempts, "planner_error", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+            attempts.append(AttemptRecord(run, rnd, rows, "planner_error", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
                                           "", 0, len(obs.points)))
-            timing.append(TimingRecord(run, rnd, n_attempts, time.perf_counter() - t0, t1 - t0,
+            timing.append(TimingRecord(run, rnd, rows, time.perf_counter() - t0, t1 - t0,
                                        time.perf_counter() - t1))
             end = "planner_error"
             break
         t2 = time.perf_counter()
         grasps = result.grasps if result is not None else None
         if grasps is None or len(grasps) == 0:
-            attempts.append(AttemptRecord(run, rnd, n_attempts, "no_grasp", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, "", 0,
+            again = reviews < config.max_reviews
+            kind = "review" if again else "no_grasp"
+            attempts.append(AttemptRecord(run, rnd, rows, kind, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, "", 0,
                                           len(obs.points)))
-            timing.append(TimingRecord(run, rnd, n_attempts, t2 - t0, t1 - t0, t2 - t1))
-            draw(n_attempts, obs, None, "no_grasp")
+            timing.append(TimingRecord(run, rnd, rows, t2 - t0, t1 - t0, t2 - t1))
+            draw(rows, obs, None, kind)
+            rows += 1
+            if again:  # a new view, which is not an attempt
+                reviews += 1
+                continue
             end = "no_grasp"
             break
+        reviews = 0
         best = grasps.take(np.array([0]))
         names = dict(scene.body_names)
         outcome = execute_grasp(
@@ -348,13 +384,14 @@ def run_round(
             failures_in_row += 1
         attempts.append(
             AttemptRecord(
-                run, rnd, n_attempts, outcome.outcome.value, float(best.qualities[0]),
+                run, rnd, rows, outcome.outcome.value, float(best.qualities[0]),
                 _approach_angle_deg(best.rotations[0]), *map(float, best.positions[0]),
                 float(best.widths[0]), name, len(grasps), len(obs.points),
             )
         )
-        timing.append(TimingRecord(run, rnd, n_attempts, t3 - t0, t1 - t0, t2 - t1, t3 - t2))
-        draw(n_attempts, obs, grasps, outcome.outcome.value)
+        timing.append(TimingRecord(run, rnd, rows, t3 - t0, t1 - t0, t2 - t1, t3 - t2))
+        draw(rows, obs, grasps, outcome.outcome.value)
+        rows += 1
         n_attempts += 1
     seconds = time.perf_counter() - t_round - drawing_s
     record = RoundRecord(run, rnd, placed, removed, n_attempts, successes, end)

@@ -46,9 +46,13 @@ def benchmark_parser() -> argparse.ArgumentParser:
                    help="the simulated hand and the geometry the planner decodes grasps for (default panda)")
     p.add_argument("--planner", default="model",
                    help="'model' (bundled weights), 'baseline', a .safetensors path, or a service URL")
-    p.add_argument("--camera", choices=["orbitgrasp", "edgegrasp"], default="orbitgrasp",
-                   help="single-view camera distribution")
-    p.add_argument("--noise", type=float, default=0.0005, help="point noise std (m), default 0.0005")
+    p.add_argument("--protocol", choices=["orbitgrasp", "vgn"], default="orbitgrasp",
+                   help="perception: 'orbitgrasp' (back-projected depth, point noise; default) or 'vgn' (depth "
+                   "noise, TSDF fusion, the VGN crop, up to 3 new views when nothing is found)")
+    p.add_argument("--camera", choices=["orbitgrasp", "edgegrasp"], default=None,
+                   help="single-view camera distribution (default: the protocol's, orbitgrasp / edgegrasp)")
+    p.add_argument("--noise", type=float, default=None,
+                   help="noise std (m): on points (orbitgrasp protocol, default 0.0005) or on depth (vgn, 0.0008)")
     p.add_argument("--workers", type=int, default=None,
                    help="parallel processes over rounds (default: all cores; results do not depend on it)")
     p.add_argument("--gui", action="store_true", help="watch in the PyBullet GUI (needs a display)")
@@ -121,8 +125,9 @@ def benchmark_main(argv: Sequence[str] | None = None) -> int:
         objects=str(args.objects) if args.objects is not None else None,
         hand=args.hand,
         gripper=args.gripper,
-        noise_std=args.noise,
-        camera=args.camera,
+        noise_std=args.noise if args.noise is not None else (0.0008 if args.protocol == "vgn" else 0.0005),
+        camera=args.camera or ("edgegrasp" if args.protocol == "vgn" else "orbitgrasp"),
+        protocol=args.protocol,
         gui=args.gui,
         save_images=args.save_images,
     )
