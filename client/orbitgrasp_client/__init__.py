@@ -5,7 +5,9 @@ controller without torch, pybullet or open3d.
 
 - :class:`OrbitGraspClient`, :class:`AsyncOrbitGraspClient`: ``health``, ``ready``,
   ``model_info``, ``detect`` (raw float32 bodies for large clouds, retries, timeouts).
-- :class:`DetectResponse`, :class:`Grasp`: typed answers with numpy accessors.
+- :class:`DetectResponse`, :class:`Grasp`, :class:`Funnel`: typed answers with numpy
+  accessors; ``DetectResponse.why_empty()`` says which stage left no grasp.
+- :class:`NormalsWarning`: given normals that face away from the camera.
 - :mod:`orbitgrasp_client.robot`: grasps in a robot base frame, pre-grasp and retreat
   waypoints, UR poses (``p[x, y, z, rx, ry, rz]``).
 - :mod:`orbitgrasp_client.io`: PLY, PCD, NPZ and NPY readers; depth image to cloud.
@@ -13,7 +15,7 @@ controller without torch, pybullet or open3d.
 """
 
 from . import io, robot
-from ._client import AsyncOrbitGraspClient, OrbitGraspClient
+from ._client import AsyncOrbitGraspClient, NormalsWarning, OrbitGraspClient
 from ._errors import (
     APIConnectionError,
     APIError,
@@ -29,7 +31,7 @@ from ._errors import (
     UnprocessableEntityError,
 )
 from ._retry import RetryPolicy
-from ._types import DetectResponse, Float32Array, Grasp
+from ._types import DetectResponse, Float32Array, Funnel, Grasp
 from ._wire import DetectOptions, WireFormat
 
 __version__ = "0.2.0"
@@ -45,8 +47,10 @@ __all__ = [
     "DetectOptions",
     "DetectResponse",
     "Float32Array",
+    "Funnel",
     "Grasp",
     "InternalServerError",
+    "NormalsWarning",
     "NotFoundError",
     "OrbitGraspClient",
     "PayloadTooLargeError",
