@@ -99,6 +99,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["render"]:  # --camera -0.24,0.48,0.32: a vector, not an option
+        try:
+            from orbitgrasp_client.cli import join_vector_values
+        except ImportError:  # the client is not installed: render says so when it reads a cloud
+            pass
+        else:
+            argv = join_vector_values(argv)
     if argv and argv[0] in _DELEGATED:
         return int(_DELEGATED[argv[0]](argv[1:]) or 0)
     args = build_parser().parse_args(argv)

@@ -339,3 +339,15 @@ def test_render_cli_draws_a_saved_answer_without_a_model(tmp_path: Path, monkeyp
     with pytest.raises(SystemExit):
         render_main(["grasps", "--response", str(tmp_path / "other.json"), "--out", str(tmp_path / "d.png")])
     assert "not an answer" in capsys.readouterr().err
+
+
+def test_render_takes_a_camera_with_a_negative_first_coordinate(tmp_path: Path) -> None:
+    from orbitgrasp.cli import main
+    from orbitgrasp.model.synthetic import synthetic_depth_scene
+
+    scene = synthetic_depth_scene(seed=0)
+    cloud = tmp_path / "c.npy"
+    np.save(cloud, scene.points[::8].astype(np.float32))
+    out = tmp_path / "r.png"
+    assert main(["render", "grasps", str(cloud), "--camera", "-0.24,0.48,0.32", "--out", str(out), "--top", "2"]) == 0
+    assert out.stat().st_size > 1000
