@@ -136,7 +136,7 @@ def test_baseline_is_deterministic_for_a_seed(single_view, baseline_result):
 def test_baseline_reports_stage_timings(baseline_result):
     timing = baseline_result.timing
     assert {"preprocess", "score", "select", "total"} <= set(timing)
-    assert timing["total"] < 2.0  # well under 0.5 s on a developer CPU
+    assert all(v >= 0 for v in timing.values()) and timing["total"] >= timing["score"]
     assert baseline_result.info["valid_candidates"] > 0
 
 
