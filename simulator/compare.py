@@ -26,8 +26,10 @@ from .benchmark import AttemptRecord, RoundRecord, _read_rows
 
 __all__ = ["Folder", "bootstrap_ci", "compare_main", "load", "paired_difference", "report"]
 
-#: Benchmark settings that must agree for two folders' rounds to be the same scenes.
-_PAIRED_KEYS = ("scene", "view", "seed", "split", "objects", "objects_per_round", "noise_std", "camera", "gripper")
+#: Benchmark settings that must agree for two folders' rounds to be the same scenes and
+#: first views (the gripper and the planner may differ: they are what is compared).
+_PAIRED_KEYS = ("scene", "view", "seed", "split", "objects", "objects_per_round", "noise_std", "camera",
+                "protocol")
 
 
 @dataclass
