@@ -167,6 +167,8 @@ def datagen_parser() -> argparse.ArgumentParser:
                    "a killed job loses the shards in progress)")
     p.add_argument("--points-per-object", type=int, default=20)
     p.add_argument("--orientations", type=int, default=36)
+    p.add_argument("--gripper", choices=sorted(GRIPPERS), default="panda",
+                   help="the simulated hand and the geometry the labels are for (default panda)")
     p.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
     p.add_argument("--ray", default=None, metavar="ADDRESS",
                    help="run the shards as Ray tasks on this cluster ('auto', 'ray://host:10001', or 'local')")
@@ -195,6 +197,7 @@ def datagen_main(argv: Sequence[str] | None = None) -> int:
         scenes_per_shard=args.scenes_per_shard,
         points_per_object=args.points_per_object,
         orientations=args.orientations,
+        gripper=args.gripper,
     )
     # SIGTERM (kill, a scheduler's stop) unwinds like Ctrl-C: the workers are stopped and
     # the manifest lists the finished shards; a rerun of the command goes on from there.

@@ -47,7 +47,7 @@ from scipy.spatial import cKDTree
 from orbitgrasp.model.cloud import PreprocessConfig, farthest_point_sampling, preprocess
 from orbitgrasp.model.data import REASONS, GraspRecords, Shard, read_shard, shard_name, write_shard
 from orbitgrasp.model.errors import OrbitGraspError
-from orbitgrasp.model.grasp import PANDA
+from orbitgrasp.model.grasp import GRIPPERS, GripperSpec, gripper_preset
 from orbitgrasp.model.orbit import hand_rotations, orbit_directions, table_backoff, tcp_positions
 
 from .bullet import World, pose
@@ -89,7 +89,8 @@ class DatagenConfig:
     scenes: int = 100
     seed: int = 0
     objects: str | None = None  # VGN-layout root (its <scene>/train split); None: built-in set
-    hand: str | None = None  # hand URDF; None: <objects>/panda/hand.urdf if present, else built in
+    hand: str | None = None  # hand URDF; None: <objects>/panda/hand.urdf if present (Panda), else built in
+    gripper: str = "panda"  # a GRIPPERS preset: the simulated hand and the labelled grasps' geometry
     scenes_per_shard: int = 1
     mean_objects: float = 4.0  # objects per scene ~ Poisson(mean) + 1
     max_objects: int = 10
@@ -108,6 +109,8 @@ class DatagenConfig:
             raise ValueError(f"view must be 'single' or 'multi', got {self.view!r}")
         if self.scenes < 1 or self.scenes_per_shard < 1:
             raise ValueError("scenes and scenes_per_shard must be >= 1")
+        if self.gripper not in GRIPPERS:
+            raise ValueError(f"gripper must be one of {', '.join(sorted(GRIPPERS))}, got {self.gripper!r}")
 
     @property
     def num_shards(self) -> int:
@@ -199,7 +202,8 @@ def label_scene(
     count = int(min(config.max_objects, rng.poisson(config.mean_objects) + 1))
     spec = scene.generate(config.scene, object_set, count, rng, seed=scene_id)
     placement_of = {b: i for i, b in enumerate(scene.object_bodies())}
-    hand = Hand(world, urdf=hand_urdf)
+    gripper_spec = gripper_preset(config.gripper)
+    hand = Hand(world, gripper_spec, urdf=hand_urdf)
     cameras = [random_view(rng, kind=config.camera)] if config.view == "single" else multi_view()
     noise_seed = int(rng.integers(2**63))
     obs = observe(world, cameras, noise_std=config.noise_std, rng=np.random.default_rng(noise_seed))
@@ -245,7 +249,8 @@ def label_scene(
         normals = normals / normals.norm(dim=1, keepdim=True)
         approaches = orbit_directions(normals, config.orientations, generator=gen)  # (k, A, 3)
         label, reason, n_exec = label_grasps(
-            world, hand, contacts, normals, approaches, target=body, static_bodies={scene.table}, state=state
+            world, hand, contacts, normals, approaches, target=body, static_bodies={scene.table}, state=state,
+            gripper=gripper_spec,
         )
         executed += n_exec
         n = k * config.orientations
@@ -280,6 +285,7 @@ def label_grasps(
     static_bodies: set[int],
     state: int,
     table_height: float = TABLE_HEIGHT,
+    gripper: GripperSpec | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Label orbit grasps on one object by executing them.
 
@@ -288,14 +294,17 @@ def label_grasps(
         approaches: ``(K, A, 3)`` unit approach directions on each contact's orbit.
         target: the body the contacts lie on; only lifting it is a success.
         state: a saved world state to return to after each executed trial.
+        gripper: the geometry the grasps are decoded for (default: the hand's), which must
+            be the simulated hand's.
 
     Returns:
         ``(label (K, A) uint8, reason (K, A) uint8 index into REASONS, executed trials)``.
     """
     k, a = approaches.shape[:2]
+    spec = hand.spec if gripper is None else gripper
     rotations = hand_rotations(normals, approaches)  # (K, A, 3, 3)
-    tcps = tcp_positions(contacts, normals)[:, None, :].expand(-1, a, -1)
-    tcps, valid = table_backoff(tcps, rotations, table_height)
+    tcps = tcp_positions(contacts, normals, spec)[:, None, :].expand(-1, a, -1)
+    tcps, valid = table_backoff(tcps, rotations, table_height, spec)
     reason = np.full((k, a), _REASON["table"], dtype=np.uint8)
     label = np.zeros((k, a), dtype=np.uint8)
     executed = 0
@@ -324,7 +333,8 @@ def generate_shard(config: DatagenConfig, index: int) -> tuple[Shard, ShardStats
     entries, parts, executed = [], [], 0
     with World() as world:
         for local, scene_id in enumerate(config.shard_scenes(index)):
-            entry, records, n_exec = label_scene(world, config, scene_id, hand_urdf=resolve_hand_urdf(config.hand, config.objects))
+            hand_urdf = resolve_hand_urdf(config.hand, config.objects, gripper_preset(config.gripper))
+            entry, records, n_exec = label_scene(world, config, scene_id, hand_urdf=hand_urdf)
             records.scene[:] = local
             entries.append(entry)
             parts.append(records)
@@ -486,6 +496,8 @@ def run_datagen(
     """
     out.mkdir(parents=True, exist_ok=True)
     previous = recorded_config(out)
+    if previous is not None:
+        previous = {"gripper": "panda", **previous}  # jobs recorded before the setting were Panda jobs
     if previous is None:
         _write_json(out / "config.json", config.to_dict())
     elif previous != config.to_dict():
@@ -585,5 +597,6 @@ def _manifest(config: DatagenConfig, stats: dict[int, ShardStats], failures: dic
         "cpu_hours": cpu / 3600.0,
         "labels_per_core_hour": labels / (cpu / 3600.0) if cpu > 0 else 0.0,
         "max_worker_rss_mb": max((s.max_rss_mb for s in done), default=0.0),
-        "gripper": {"max_opening": PANDA.max_opening, "tcp_offset": PANDA.tcp_offset},
+        "gripper": {"name": config.gripper, "max_opening": gripper_preset(config.gripper).max_opening,
+                    "tcp_offset": gripper_preset(config.gripper).tcp_offset},
     }

@@ -259,7 +259,8 @@ def test_default_sharding_is_one_scene_and_an_older_job_keeps_its_own(tmp_path: 
     assert datagen_main(argv) == 0
     want = json.loads((committed / "manifest.json").read_text())
     got = json.loads((old / "manifest.json").read_text())
-    assert got["config"] == want["config"] and got["shards"]["files"] == want["shards"]["files"]
+    # (recorded before the gripper setting: a Panda job)
+    assert got["config"] == {**want["config"], "gripper": "panda"} and got["shards"]["files"] == want["shards"]["files"]
     assert (got["shards"]["done"], got["shards"]["total"], got["shards"]["failed"]) == (6, 10, 0)
     w, g = want["settings"]["pile/single"], got["settings"]["pile/single"]
     for key in ("scenes", "labels", "positives", "executed_trials", "reasons"):
@@ -363,3 +364,35 @@ def test_library_fps_from_a_start_matches_a_brute_force_reference() -> None:
     for bad in (-1, len(p), torch.tensor([0, 1])):
         with pytest.raises(InvalidInputError, match="start"):
             farthest_point_sampling(p, 3, start=bad)
+
+
+def test_labels_for_the_robotiq_2f85_are_decoded_for_its_hand(tmp_path: Path) -> None:
+    from orbitgrasp.model.grasp import ROBOTIQ_2F85
+    from orbitgrasp.simulator.hand import Hand
+
+    world, table, box = _box_world(tmp_path)
+    hand = Hand(world, ROBOTIQ_2F85)
+    state = world.save_state()
+    contacts = torch.tensor([[0.15, 0.175, 0.10]], dtype=torch.float64)
+    normals = torch.tensor([[0.0, 1.0, 0.0]], dtype=torch.float64)
+    approaches = torch.tensor([[[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)
+    label, reason, _ = label_grasps(
+        world, hand, contacts, normals, approaches, target=box, static_bodies={table}, state=state
+    )
+    names = [REASONS[i] for i in reason[0]]
+    assert label[0].tolist() == [1, 0], names  # top-down holds the 5 cm box; from below meets the table
+    world.close()
+    with pytest.raises(ValueError, match="gripper"):
+        DatagenConfig(gripper="robotiq_3f")
+    config = DatagenConfig(scenes=1, gripper="robotiq_2f85")
+    assert config.to_dict()["gripper"] == "robotiq_2f85"
+
+
+def test_a_job_recorded_before_the_gripper_setting_resumes_as_a_panda_job(tmp_path: Path) -> None:
+    config = DatagenConfig(scene="packed", scenes=1, seed=4)
+    old = {k: v for k, v in config.to_dict().items() if k != "gripper"}
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    manifest = run_datagen(config, tmp_path, workers=1, progress=False)
+    assert manifest["gripper"]["name"] == "panda"
+    with pytest.raises(ValueError, match="different job"):
+        run_datagen(replace(config, gripper="robotiq_2f85"), tmp_path, workers=1, progress=False)
