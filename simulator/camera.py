@@ -29,6 +29,7 @@ __all__ = [
     "DepthImage",
     "Intrinsics",
     "Observation",
+    "camera_list",
     "depth_to_points",
     "look_at",
     "multi_view",
@@ -278,6 +279,21 @@ class Observation:
         return self.camera_positions[self.view_index]
 
 
+def camera_list(
+    cameras: Camera | Sequence[Camera], noise_std: float, rng: np.random.Generator | None, what: str
+) -> list[Camera]:
+    """The cameras of an observation as a list, after checking its noise settings.
+
+    Raises:
+        ValueError: ``noise_std < 0``, or ``noise_std > 0`` without ``rng``.
+    """
+    if noise_std < 0.0:
+        raise ValueError(f"noise_std must be >= 0, got {noise_std}")
+    if noise_std > 0.0 and rng is None:
+        raise ValueError(f"{what}: noise_std > 0 needs an rng")
+    return [cameras] if isinstance(cameras, Camera) else list(cameras)
+
+
 def observe(
     world: World,
     cameras: Camera | Sequence[Camera],
@@ -291,11 +307,7 @@ def observe(
     Raises:
         ValueError: ``noise_std < 0``, or ``noise_std > 0`` without ``rng``.
     """
-    cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
-    if noise_std < 0.0:
-        raise ValueError(f"noise_std must be >= 0, got {noise_std}")
-    if noise_std > 0.0 and rng is None:
-        raise ValueError("observe: noise_std > 0 needs an rng")
+    cams = camera_list(cameras, noise_std, rng, "observe")
     points, bodies, views = [], [], []
     for i, cam in enumerate(cams):
         p, _, b = depth_to_points(render(world, cam))

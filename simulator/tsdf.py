@@ -24,7 +24,7 @@ import numpy as np
 from scipy import ndimage
 
 from .bullet import World
-from .camera import Camera, DepthImage, Observation, render
+from .camera import Camera, DepthImage, Observation, camera_list, render
 
 __all__ = ["VGN_CROP", "TSDFConfig", "TSDFVolume", "observe_tsdf"]
 
@@ -166,11 +166,7 @@ def observe_tsdf(
     Raises:
         ValueError: ``noise_std < 0``, or ``noise_std > 0`` without ``rng``.
     """
-    cams = [cameras] if isinstance(cameras, Camera) else list(cameras)
-    if noise_std < 0.0:
-        raise ValueError(f"noise_std must be >= 0, got {noise_std}")
-    if noise_std > 0.0 and rng is None:
-        raise ValueError("observe_tsdf: noise_std > 0 needs an rng")
+    cams = camera_list(cameras, noise_std, rng, "observe_tsdf")
     volume = TSDFVolume(config)
     for cam in cams:
         image = render(world, cam)
