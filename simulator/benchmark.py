@@ -508,6 +508,11 @@ def _rounds_in_process(
             emit(run_round(bench, planner, run, rnd, image_dir=image_dir(run)))
 
 
+def _image_dir(images: Path | None, config: BenchmarkConfig, run: int) -> Path | None:
+    """Where run ``run``'s attempt images go (``None``: no images)."""
+    return None if images is None else images / (f"run{run:02d}" if config.runs > 1 else "")
+
+
 def _worker(args: tuple[BenchmarkConfig, str, dict[str, Any], list[tuple[int, int]], Any, Path | None]) -> int:
     config, planner_spec, planner_options, units, results, images = args
     import torch
@@ -515,10 +520,7 @@ def _worker(args: tuple[BenchmarkConfig, str, dict[str, Any], list[tuple[int, in
     torch.set_num_threads(1)
     planner = make_planner(planner_spec, gripper=gripper_preset(config.gripper), **planner_options)
 
-    def image_dir(run: int) -> Path | None:
-        return None if images is None else images / (f"run{run:02d}" if config.runs > 1 else "")
-
-    _rounds_in_process(config, planner, units, results.put, image_dir)
+    _rounds_in_process(config, planner, units, results.put, lambda run: _image_dir(images, config, run))
     return len(units)
 
 
@@ -596,7 +598,7 @@ def run_benchmark(
     images = out / "images" if config.save_images and out is not None else None
 
     def image_dir(run: int) -> Path | None:
-        return None if images is None else images / (f"run{run:02d}" if config.runs > 1 else "")
+        return _image_dir(images, config, run)
 
     gen = _progress(len(wanted), len(wanted) - len(units), f"{config.scene}/{config.view}") if progress else None
     update = next(gen) if gen is not None else (lambda r: None)

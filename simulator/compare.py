@@ -66,16 +66,21 @@ def _rates(totals: np.ndarray) -> tuple[float, float]:
     return (s / a if a else 0.0, r / p if p else 0.0)
 
 
+def _pooled(rows: np.ndarray, picks: np.ndarray) -> np.ndarray:
+    """``(B, 2)`` pooled (GSR, DR) of the resamples ``picks`` ``(B, R)`` of ``rows`` ``(R, 4)``."""
+    s = rows[picks].sum(axis=-2)
+    gsr = np.divide(s[..., 0], s[..., 1], out=np.zeros(s.shape[:-1]), where=s[..., 1] > 0)
+    dr = np.divide(s[..., 2], s[..., 3], out=np.zeros(s.shape[:-1]), where=s[..., 3] > 0)
+    return np.stack([gsr, dr], axis=-1)
+
+
 def bootstrap_ci(rows: np.ndarray, *, resamples: int = 2000, seed: int = 0, level: float = 0.95) -> np.ndarray:
     """``[[gsr_lo, gsr_hi], [dr_lo, dr_hi]]`` of pooled rates over rounds resampled with
     replacement (``rows``: ``(R, 4)`` per-round ``[successes, attempts, removed, placed]``)."""
     rng = np.random.default_rng(seed)
     picks = rng.integers(0, len(rows), size=(resamples, len(rows)))
-    sums = rows[picks].sum(axis=1)  # (B, 4)
-    gsr = np.divide(sums[:, 0], sums[:, 1], out=np.zeros(resamples), where=sums[:, 1] > 0)
-    dr = np.divide(sums[:, 2], sums[:, 3], out=np.zeros(resamples), where=sums[:, 3] > 0)
     q = [(1 - level) / 2, 1 - (1 - level) / 2]
-    return np.array([np.quantile(gsr, q), np.quantile(dr, q)])
+    return np.quantile(_pooled(rows, picks), q, axis=0).T
 
 
 def paired_difference(a: Folder, b: Folder, *, resamples: int = 2000, seed: int = 0) -> dict:
@@ -89,14 +94,7 @@ def paired_difference(a: Folder, b: Folder, *, resamples: int = 2000, seed: int 
     xb = np.stack([rb[k] for k in keys])
     rng = np.random.default_rng(seed)
     picks = rng.integers(0, len(keys), size=(resamples, len(keys)))
-
-    def pooled(x: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        s = x[idx].sum(axis=-2)
-        gsr = np.divide(s[..., 0], s[..., 1], out=np.zeros(s.shape[:-1]), where=s[..., 1] > 0)
-        dr = np.divide(s[..., 2], s[..., 3], out=np.zeros(s.shape[:-1]), where=s[..., 3] > 0)
-        return np.stack([gsr, dr], axis=-1)
-
-    diff = pooled(xa, picks) - pooled(xb, picks)
+    diff = _pooled(xa, picks) - _pooled(xb, picks)
     point = np.array(_rates(xa.sum(0))) - np.array(_rates(xb.sum(0)))
     ci = np.quantile(diff, [0.025, 0.975], axis=0).T  # (2, 2)
     return {"rounds": len(keys), "gsr": float(point[0]), "gsr_ci": ci[0].tolist(),
