@@ -20,6 +20,7 @@ import torch
 from .config import config_to_dict
 from .cpu import resolve_precision
 from .detection import Detector
+from .grasp import GRIPPERS
 from .weights_io import WeightsError, load_weights, sha256_file, tensor_checksum
 
 __all__ = ["DEFAULT_CARD", "DEFAULT_WEIGHTS", "default_card", "load_detector"]
@@ -35,6 +36,17 @@ def default_card() -> dict[str, Any]:
     return json.loads(DEFAULT_CARD.read_text())
 
 
+def _trained_gripper(card: dict[str, Any]) -> str:
+    """The gripper preset the weights were trained for: the card's (or the training card in
+    the file's metadata), ``panda`` when neither names one."""
+    if "gripper" in card:
+        return str(card["gripper"])
+    try:
+        return str(json.loads(card.get("metadata", {}).get("card", "{}")).get("gripper", "panda"))
+    except ValueError:
+        return "panda"
+
+
 def load_detector(
     path: Path | None = None, *, device: str = "cpu", precision: str = "fp32"
 ) -> tuple[Detector, dict[str, Any]]:
@@ -46,7 +58,8 @@ def load_detector(
     answers on every machine; bf16 deviates by about 5e-3 of the outputs' range.
 
     The card has at least ``name``, ``version``, ``trained``, ``parameters``, ``config``,
-    ``sha256`` (of the file) and ``tensor_sha256`` (of its tensors alone). For the bundled model it is :data:`DEFAULT_CARD`; for other files it
+    ``sha256`` (of the file), ``tensor_sha256`` (of its tensors alone) and ``gripper`` (the
+    preset its training labels were for, the service's default gripper). For the bundled model it is :data:`DEFAULT_CARD`; for other files it
     is built from the file's metadata (``metadata`` holds all of it).
 
     Raises:
@@ -76,11 +89,14 @@ def load_detector(
         }
     card = {
         **card,
+        "gripper": _trained_gripper(card),
         "parameters": network.num_parameters(),
         "config": config_to_dict(network.config),
         "sha256": digest,
         "tensor_sha256": tensor_checksum(path),
     }
+    if card["gripper"] not in GRIPPERS:
+        raise WeightsError(f"{path}: trained for gripper {card['gripper']!r}, not one of {', '.join(sorted(GRIPPERS))}")
     edge = resolve_precision(precision, device)
     network.set_edge_dtype(torch.bfloat16 if edge == "bf16" else None)
     card["edge_precision"] = edge

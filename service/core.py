@@ -18,7 +18,7 @@ from orbitgrasp.model.cloud import Workspace
 from orbitgrasp.model.collision import CollisionConfig
 from orbitgrasp.model.detection import Detection, DetectionConfig
 from orbitgrasp.model.errors import InvalidInputError
-from orbitgrasp.model.grasp import PANDA, gripper_preset
+from orbitgrasp.model.grasp import gripper_preset
 from orbitgrasp.model.table import TableFitConfig
 from orbitgrasp.model.target import Target
 
@@ -57,21 +57,22 @@ def _workspace(box: Box | None) -> Workspace | None:
     return None if box is None else Workspace(lower=box.lower, upper=box.upper)
 
 
-def model_arguments(call: DetectCall) -> tuple[dict[str, Any], DetectionConfig]:
+def model_arguments(call: DetectCall, default_gripper: str = "panda") -> tuple[dict[str, Any], DetectionConfig]:
     """``(keyword arguments of Detector.prepare, DetectionConfig)`` for a call.
 
-    The gripper is the request's preset (default: the Panda) with its fields replaced by
-    those given; ``palm_size`` overrides the preset's hand body in the collision check.
+    The gripper is the request's preset (default: ``default_gripper``, the one the served
+    model was trained for) with its fields replaced by those given; ``palm_size``
+    overrides the preset's hand body in the collision check.
 
     Raises:
         InvalidInputError: a gripper that :class:`GripperSpec` refuses (field ``gripper``).
     """
     o = call.options
-    gripper, palm = PANDA, None
+    gripper, palm = gripper_preset(default_gripper), None
     if o.gripper is not None:
         changes = {k: getattr(o.gripper, k) for k in _GRIPPER_FIELDS if getattr(o.gripper, k) is not None}
         try:
-            gripper = replace(gripper_preset(o.gripper.preset or "panda"), **changes)
+            gripper = replace(gripper_preset(o.gripper.preset or default_gripper), **changes)
         except ValueError as exc:
             raise InvalidInputError(f"gripper: {exc}", field="gripper") from None
         palm = o.gripper.palm_size

@@ -246,7 +246,7 @@ class Predictor:
 
     def _prepare(self, call: DetectCall) -> tuple[Prepared, DetectionConfig, float]:
         started = time.perf_counter()
-        kwargs, config = model_arguments(call)
+        kwargs, config = model_arguments(call, self.card.get("gripper", "panda"))
         return self.detector.prepare(call.points, **kwargs), config, started
 
     def _end_preparing(self, _future: Future) -> None:

@@ -96,12 +96,12 @@ class TargetOptions(_Strict):
 
 
 class GripperOptions(_Strict):
-    """Parallel-jaw gripper geometry, metres: a named preset (default ``panda``), each field
+    """Parallel-jaw gripper geometry, metres: a named preset (default: the model's), each field
     given overriding the preset's value (the figures in brackets are the Panda's)."""
 
     preset: Literal[GRIPPER_PRESETS] | None = Field(  # type: ignore[valid-type]
         None,
-        description="named gripper: 'panda' (Franka Panda hand, the default) or 'robotiq_2f85' "
+        description="named gripper: 'panda' (Franka Panda hand) or 'robotiq_2f85' "
         "(Robotiq 2F-85: 85 mm stroke, TCP 0.15 m from the flange)",
     )
     max_opening: Length | None = Field(None, description="distance between the open finger pads (0.08)")
@@ -160,7 +160,8 @@ class GraspOptions(_Strict):
     )
     target: TargetOptions | None = Field(None, description="grasps on this object only (k = 1)")
     gripper: GripperOptions | None = Field(
-        None, description="gripper geometry: a preset and per-field overrides (default: Franka Panda)"
+        None, description="gripper geometry: a preset and per-field overrides (default: the gripper the "
+        "model was trained for, GET /v1/model 'gripper'; the bundled model's is the Franka Panda)"
     )
     return_coefficients: bool = Field(False, description="include per-point SH coefficients")
     return_point_quality: bool = Field(False, description="include the best quality per point")

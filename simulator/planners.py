@@ -24,6 +24,7 @@ towards its own point's camera. The service's request takes one camera, so
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -73,6 +74,8 @@ __all__ = [
 
 #: The clutter-removal crop every planner applies by default.
 BENCHMARK_WORKSPACE = Workspace.benchmark()
+
+log = logging.getLogger(__name__)
 
 
 def service_inputs(
@@ -186,6 +189,10 @@ class ModelPlanner:
         self.config = config or DetectionConfig()
         self.num_centers = num_centers
         self.name = "model" if weights is None else f"model:{Path(weights).name}"
+        trained_for = None if self.card is None else self.card.get("gripper")
+        if trained_for is not None and GRIPPERS.get(trained_for) != self.config.gripper:
+            log.warning("%s was trained for the %s gripper; its grasps are decoded for another one",
+                        self.name, trained_for)
 
     def plan(
         self, points: np.ndarray, camera_position: np.ndarray | None, *, table_height: float
@@ -268,8 +275,8 @@ class HttpPlanner:
             same_sweep = replace(collision, approach_clearance=default.collision.approach_clearance)
             if same_sweep != default.collision:
                 unsupported.append("collision thresholds other than approach_clearance")
-        self._gripper = _gripper_option(self.config.gripper, default.gripper)
-        if self._gripper is None and self.config.gripper != default.gripper:
+        self._gripper = _gripper_option(self.config.gripper)
+        if self._gripper is None:
             unsupported.append("a gripper other than its presets")
         if unsupported:
             raise ValueError(f"the service does not expose {', '.join(unsupported)}")
@@ -354,10 +361,9 @@ class HttpPlanner:
         return PlanResult(grasps, timing, info)
 
 
-def _gripper_option(gripper: GripperSpec, default: GripperSpec) -> dict[str, str] | None:
-    """The request's ``gripper`` for a preset (``None``: the default, or no preset)."""
-    if gripper == default:
-        return None
+def _gripper_option(gripper: GripperSpec) -> dict[str, str] | None:
+    """The request's ``gripper`` for a preset, always named (the service's default is its
+    model's gripper, which need not be this one); ``None``: no preset is ``gripper``."""
     names = [name for name, spec in GRIPPERS.items() if spec == gripper]
     return {"preset": names[0]} if names else None
 

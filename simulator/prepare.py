@@ -83,8 +83,16 @@ def rebuild_cloud(
     )
 
 
+def _job_config(folder: Path) -> dict[str, Any]:
+    """A dataset folder's ``config.json`` (``{}`` without one); jobs recorded before the
+    ``gripper`` setting were Panda jobs."""
+    config = folder / "config.json"
+    return json.loads(config.read_text()) if config.exists() else {}
+
+
 def _bundle_of_shard(
-    world: World, path: Path, objects_root: Path | None, generated_with: str | None, source: str
+    world: World, path: Path, objects_root: Path | None, generated_with: str | None, source: str,
+    gripper: str = "panda",
 ) -> tuple[TrainingBundle, int]:
     shard = read_shard(path)
     parts, skipped = [], 0
@@ -106,7 +114,8 @@ def _bundle_of_shard(
                 offsets=np.array([0, len(cloud.points)]),
                 grasp_scene=np.zeros(n, np.int32), grasp_row=rows.astype(np.int32),
                 grasp_object=recs.object, approach=recs.approach, label=recs.label, reason=recs.reason,
-                scenes=[{"id": entry["id"], "kind": entry["kind"], "view": entry["view"], "source": source}],
+                scenes=[{"id": entry["id"], "kind": entry["kind"], "view": entry["view"], "source": source,
+                         "gripper": gripper}],
             )
         )
     return (TrainingBundle.concatenate(parts) if parts else None), skipped  # type: ignore[return-value]
@@ -121,12 +130,17 @@ def prepare_bundle(
         raise FileNotFoundError(f"no shards in {', '.join(map(str, datasets))}")
     from tqdm import tqdm
 
+    jobs = {Path(d): _job_config(Path(d)) for d in datasets}
+    grippers = {c.get("gripper", "panda") for c in jobs.values()}
+    if len(grippers) > 1:
+        raise ValueError(f"the datasets label grasps for different grippers ({', '.join(sorted(grippers))}): "
+                         "a model learns one hand's grasp quality, bundle them separately")
     parts, skipped = [], 0
     with World() as world:
         for d, p in tqdm(shards, desc="rebuild clouds", unit="shard", disable=not progress):
-            config = Path(d) / "config.json"
-            generated_with = json.loads(config.read_text()).get("objects") if config.exists() else None
-            b, s = _bundle_of_shard(world, p, objects_root, generated_with, source=f"{Path(d).name}/{p.name}")
+            job = jobs[Path(d)]
+            b, s = _bundle_of_shard(world, p, objects_root, job.get("objects"), source=f"{Path(d).name}/{p.name}",
+                                    gripper=job.get("gripper", "panda"))
             skipped += s
             if b is not None:
                 parts.append(b)

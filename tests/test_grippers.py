@@ -76,6 +76,36 @@ def test_request_preset_then_field_overrides_reach_the_detector() -> None:
     assert config.gripper == replace(ROBOTIQ_2F85, finger_depth=0.03)
 
 
+def test_the_default_gripper_is_the_served_models(tmp_path) -> None:
+    """A model trained on 2F-85 labels says so in its card, and the service decodes for that
+    hand unless the request names another."""
+    from orbitgrasp.model.config import get_preset
+    from orbitgrasp.model.default import load_detector
+    from orbitgrasp.model.network import GraspQualityNet
+    from orbitgrasp.model.weights_io import WeightsError, save_weights
+    from orbitgrasp.service.core import DetectCall, model_arguments
+    from orbitgrasp.service.schemas import GraspOptions
+
+    net = GraspQualityNet(get_preset("tiny"))
+    save_weights(net, tmp_path / "r.safetensors", {"card": '{"gripper": "robotiq_2f85"}'})
+    save_weights(net, tmp_path / "old.safetensors", {"card": "{}"})
+    save_weights(net, tmp_path / "odd.safetensors", {"card": '{"gripper": "robotiq_3f"}'})
+    assert load_detector(tmp_path / "r.safetensors")[1]["gripper"] == "robotiq_2f85"
+    assert load_detector(tmp_path / "old.safetensors")[1]["gripper"] == "panda"
+    assert load_detector()[1]["gripper"] == "panda"
+    with pytest.raises(WeightsError, match="robotiq_3f"):
+        load_detector(tmp_path / "odd.safetensors")
+
+    def config(options, default):
+        return model_arguments(DetectCall(np.zeros((2, 3), np.float32), None, options), default)[1]
+
+    assert config(GraspOptions(), "robotiq_2f85").gripper == ROBOTIQ_2F85
+    named = GraspOptions.model_validate({"gripper": {"preset": "panda"}})
+    assert config(named, "robotiq_2f85").gripper == PANDA
+    deeper = GraspOptions.model_validate({"gripper": {"finger_depth": 0.03}})
+    assert config(deeper, "robotiq_2f85").gripper == replace(ROBOTIQ_2F85, finger_depth=0.03)
+
+
 def test_every_transport_takes_the_preset() -> None:
     from pydantic import ValidationError
 

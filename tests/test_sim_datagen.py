@@ -199,6 +199,21 @@ def test_prepared_bundle_rebuilds_every_cloud_from_its_spec(tmp_path: Path) -> N
     contacts = np.concatenate([back.cloud(s)[0][back.grasp_row[back.grasp_scene == s]] for s in range(2)])
     np.testing.assert_allclose(contacts, recs.point, atol=1e-6)
     assert bundle.num_scenes == back.num_scenes
+    assert {s["gripper"] for s in back.scenes} == {config.gripper}
+
+
+def test_prepare_refuses_to_bundle_labels_of_two_grippers(tmp_path: Path) -> None:
+    import json
+
+    from orbitgrasp.simulator.prepare import prepare_bundle
+
+    for name, gripper in (("a", "panda"), ("b", "robotiq_2f85")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(json.dumps({"gripper": gripper}))
+        (tmp_path / name / shard_name(0)).write_bytes(b"")
+    with pytest.raises(ValueError, match="different grippers"):
+        prepare_bundle([tmp_path / "a", tmp_path / "b"], tmp_path / "bundle.npz", progress=False)
+    assert not (tmp_path / "bundle.npz").exists()
 
 
 def _alive(pid: int) -> bool:

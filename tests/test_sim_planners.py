@@ -316,7 +316,8 @@ def test_http_planner_sends_the_gripper_preset():
         with HttpPlanner("http://test", config=DetectionConfig(gripper=gripper), client=client) as planner:
             planner.plan(points, CAMERA, table_height=TABLE)
     queries = [dict(r.url.params) for r in sent]
-    assert queries[0]["gripper_preset"] == "robotiq_2f85" and "gripper_preset" not in queries[1]
+    # always named: the service's default is its model's gripper, which need not be the Panda
+    assert queries[0]["gripper_preset"] == "robotiq_2f85" and queries[1]["gripper_preset"] == "panda"
 
 
 def test_make_planner_loads_a_weights_file(tmp_path):

@@ -236,3 +236,41 @@ def test_the_trainer_resolves_auto_on_this_machine(bundle, tmp_path):
     attention = [m for m in trainer.model.modules() if hasattr(m, "edge_dtype")]
     want = torch.bfloat16 if expected == "bf16" else None
     assert attention and all(m.edge_dtype == want for m in attention)
+
+
+def test_fine_tuning_starts_from_the_given_weights_and_the_card_says_so(tmp_path: Path, bundle: TrainingBundle) -> None:
+    """``--init``: step 0 holds the given weights (not the seed's initialisation), the run
+    trains from there, and the card names the starting file and the labels' gripper."""
+    first = Trainer(bundle, tmp_path / "a", CFG)
+    first.fit(progress=False, max_steps=10)
+    start = first.export()
+    init = tmp_path / "a" / "model.safetensors"
+    tuned = Trainer(bundle, tmp_path / "b", replace(CFG, init=str(init), seed=1))
+    for a, b in zip(first.model.state_dict().values(), tuned.model.state_dict().values()):
+        assert torch.equal(a, b)
+    card = tuned.fit(progress=False, max_steps=5)
+    assert card["init"]["sha256"] == start["sha256"] == sha256_file(init)
+    assert card["init"]["tensor_sha256"] == start["tensor_sha256"]
+    assert card["gripper"] == card["data"]["gripper"] == "panda"
+    assert any(not torch.equal(a, b) for a, b in zip(first.model.state_dict().values(),
+                                                     tuned.model.state_dict().values()))
+    # a resumed fine-tuning run continues from its checkpoint, not from the file again
+    again = Trainer(bundle, tmp_path / "b", replace(CFG, init=str(init), seed=1))
+    assert again.step == 5
+    for a, b in zip(again.model.state_dict().values(), tuned.model.state_dict().values()):
+        assert torch.equal(a, b)
+    wider = replace(CFG, preset="cpu-l2m2" if CFG.preset != "cpu-l2m2" else "tiny", init=str(init))
+    with pytest.raises(ValueError, match="preset"):
+        Trainer(bundle, tmp_path / "c", wider)
+
+
+def test_a_bundle_knows_its_gripper_and_refuses_a_mix(tmp_path: Path, bundle: TrainingBundle) -> None:
+    from orbitgrasp.model.training.trainer import bundle_gripper
+
+    assert bundle_gripper(bundle) == "panda"  # bundles made before prepare recorded it
+    robotiq = replace(bundle, scenes=[{**s, "gripper": "robotiq_2f85"} for s in bundle.scenes])
+    assert bundle_gripper(robotiq) == "robotiq_2f85"
+    assert Trainer(robotiq, tmp_path / "r", CFG).data_info["gripper"] == "robotiq_2f85"
+    mixed = replace(bundle, scenes=[{**s, "gripper": g} for s, g in zip(bundle.scenes, ["panda", "robotiq_2f85", "panda"])])
+    with pytest.raises(ValueError, match="mixes"):
+        bundle_gripper(mixed)

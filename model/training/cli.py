@@ -45,6 +45,9 @@ def parser() -> argparse.ArgumentParser:
                    "AVX512-BF16 or the GPU supports it, else fp32)")
     p.add_argument("--recompute", choices=["none", "sampling", "all"], default=d.recompute,
                    help="attention blocks recomputed in the backward pass (less memory, more time)")
+    p.add_argument("--init", default=None, metavar="WEIGHTS",
+                   help="start from these weights (.safetensors of the same preset) instead of a random "
+                   "initialisation: fine-tuning")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many more steps (resume later)")
     p.add_argument("--no-progress", action="store_true")
     return p

@@ -47,7 +47,7 @@ from orbitgrasp.model.cpu import PRECISIONS, resolve_precision
 from orbitgrasp.model.data.bundle import TrainingBundle
 from orbitgrasp.model.network import GraspQualityNet
 from orbitgrasp.model.orbit import orbit_logits
-from orbitgrasp.model.weights_io import save_weights, sha256_file, tensor_checksum
+from orbitgrasp.model.weights_io import load_weights, save_weights, sha256_file, tensor_checksum
 
 from .dataset import Example, build_examples, feasible_mask, rotate_about_z, split_scenes
 
@@ -87,6 +87,10 @@ class TrainConfig:
     # attention blocks recomputed in the backward pass (GraspQualityNet.set_checkpointing):
     # "none", "sampling" or "all", trading time for memory
     recompute: str = "none"
+    # weights (.safetensors) to start from instead of the seed's random initialisation:
+    # fine-tuning, e.g. a model for another gripper from the default's weights; the file's
+    # network must be the preset's
+    init: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -160,9 +164,13 @@ class Trainer:
             "train_examples": len(self.train_examples),
             "val_examples": len(self.val_examples),
             "train_grasps": int(sum(len(e.labels) for e in self.train_examples)),
+            "gripper": bundle_gripper(bundle),
         }
         torch.manual_seed(config.seed)
         self.model = GraspQualityNet(get_preset(config.preset)).to(self.device)
+        self.init_info: dict[str, str] | None = None
+        if config.init is not None:
+            self.init_info = self._load_init(Path(config.init))
         self.model.set_edge_dtype(torch.bfloat16 if self.edge_precision == "bf16" else None)
         self.model.set_checkpointing(config.recompute)
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -172,6 +180,19 @@ class Trainer:
         self._stop = False
         if (self.out / "checkpoint.pt").exists():
             self._load_checkpoint()
+
+    def _load_init(self, path: Path) -> dict[str, str]:
+        """Copy the weights at ``path`` into the model; returns their name and checksums.
+
+        Raises:
+            ValueError: the file's network is not this run's preset.
+        """
+        network, meta = load_weights(path)
+        if config_to_dict(network.config) != config_to_dict(self.model.config):
+            raise ValueError(f"--init {path}: its network is not the {self.config.preset} preset's")
+        self.model.load_state_dict(network.state_dict())
+        return {"path": str(path), "name": meta.get("name", path.stem), "version": meta.get("version", "unknown"),
+                "sha256": sha256_file(path), "tensor_sha256": tensor_checksum(path)}
 
     # -- checkpoints ------------------------------------------------------------------
     def _checkpoint_state(self) -> dict[str, Any]:
@@ -358,7 +379,9 @@ class Trainer:
             "config": config_to_dict(self.model.config),
             "training": {**self.config.to_dict(), "edge_precision": self.edge_precision, "steps_done": self.step, "wall_s": round(self.elapsed_s, 1),
                          "hardware": _hardware(self.device)},
+            "gripper": self.data_info["gripper"],
             "data": self.data_info,
+            "init": self.init_info,
             "validation": val,
         }
         meta = {"name": card["name"], "version": card["version"], "card": json.dumps(card, sort_keys=True)}
@@ -367,6 +390,19 @@ class Trainer:
         card["tensor_sha256"] = tensor_checksum(path)
         (self.out / "card.json").write_text(json.dumps(card, indent=2) + "\n")
         return card
+
+
+def bundle_gripper(bundle: TrainingBundle) -> str:
+    """The gripper preset a bundle's labels are for (``panda`` for bundles made before
+    ``prepare`` recorded it).
+
+    Raises:
+        ValueError: the bundle mixes grippers.
+    """
+    names = {str(s.get("gripper", "panda")) for s in bundle.scenes}
+    if len(names) > 1:
+        raise ValueError(f"the bundle mixes labels of different grippers: {', '.join(sorted(names))}")
+    return names.pop() if names else "panda"
 
 
 def _write_durably(path: Path, write: Callable[[IO[Any]], object], *, binary: bool) -> None:
