@@ -113,8 +113,16 @@ def test_a_few_steps_lower_the_loss(tmp_path: Path, bundle: TrainingBundle) -> N
     assert after < before - 0.1, (before, after)
     assert {"val_loss", "val_accuracy", "val_ap"} <= set(card["validation"])
     assert card["training"]["steps_done"] == 40
-    for name in ("log.csv", "curves.png", "model.safetensors", "card.json", "checkpoint.pt"):
+    for name in ("log.csv", "curves.png", "model.safetensors", "card.json", "checkpoint.pt",
+                 "best.safetensors", "best.json"):
         assert (tmp_path / name).stat().st_size > 0
+    # best.*: the validation with the highest AP in the log, and its weights
+    rows = [r for r in _log(tmp_path) if r["val_ap"]]
+    top = max(rows, key=lambda r: float(r["val_ap"]))
+    best = json.loads((tmp_path / "best.json").read_text())
+    assert best["version"] == f"step-{top['step']}" == f"step-{card['training']['best_step']}"
+    assert best["validation"]["val_ap"] == pytest.approx(float(top["val_ap"]))
+    assert best["tensor_sha256"] == tensor_checksum(tmp_path / "best.safetensors")
     model, meta = load_weights(tmp_path / "model.safetensors")
     assert meta["version"] == "step-40"
     assert card["tensor_sha256"] == tensor_checksum(tmp_path / "model.safetensors")

@@ -18,9 +18,11 @@ and strings only).
 Outputs in the run folder: ``checkpoint.pt``, ``log.csv`` (one row per logged step and
 per validation; on resume the rows after the checkpoint's step are dropped, since the
 resumed run writes them again), ``curves.png`` (with matplotlib), ``model.safetensors``
-(the final weights with a model card in its metadata) and ``card.json`` (the card with
+(the final weights with a model card in its metadata), ``card.json`` (the card with
 the file's ``sha256`` and the ``tensor_sha256`` of its tensors alone, which a resumed
-run shares with an unbroken one although the cards' ``wall_s`` differ).
+run shares with an unbroken one although the cards' ``wall_s`` differ), and
+``best.safetensors`` / ``best.json``: the weights of the validation with the best AP so
+far (model selection on the validation scenes, never on benchmark objects).
 """
 
 from __future__ import annotations
@@ -177,6 +179,8 @@ class Trainer:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.optimizer, _lr_lambda(config))
         self.step = 0
         self.elapsed_s = 0.0
+        #: the best validation AP so far and its step (``best.safetensors`` holds those weights)
+        self.best_ap, self.best_step = -1.0, -1
         self._stop = False
         if (self.out / "checkpoint.pt").exists():
             self._load_checkpoint()
@@ -202,6 +206,8 @@ class Trainer:
             "scheduler": self.scheduler.state_dict(),
             "step": self.step,
             "elapsed_s": self.elapsed_s,
+            "best_ap": self.best_ap,
+            "best_step": self.best_step,
             "torch_rng": torch.get_rng_state(),
             "config": json.dumps(self.config.to_dict(), sort_keys=True),
         }
@@ -227,6 +233,8 @@ class Trainer:
         self.scheduler.load_state_dict(state["scheduler"])
         self.step = int(state["step"])
         self.elapsed_s = float(state["elapsed_s"])
+        self.best_ap = float(state.get("best_ap", -1.0))
+        self.best_step = int(state.get("best_step", -1))
         torch.set_rng_state(state["torch_rng"].cpu())
         if self.device.type == "cuda":
             if "cuda_rng" in state:
@@ -351,7 +359,11 @@ class Trainer:
                         window.clear()
                         bar.set_postfix(loss=f"{row['loss']:.3f}", acc=f"{row['accuracy']:.3f}")
                     if self.step % cfg.val_every == 0 or self.step == cfg.steps:
-                        row.update(self.validate())
+                        val = self.validate()
+                        row.update(val)
+                        if val.get("val_ap", float("nan")) > self.best_ap:
+                            self.best_ap, self.best_step = float(val["val_ap"]), self.step
+                            self.export(val, name="best")
                     if row:
                         row.update(step=self.step, elapsed_s=round(self.elapsed_s, 3), lr=self.scheduler.get_last_lr()[0])
                         writer.writerow(row)
@@ -368,9 +380,12 @@ class Trainer:
         plot_curves(log_path, self.out / "curves.png")
         return card
 
-    def export(self) -> dict[str, Any]:
-        """Write ``model.safetensors`` and ``card.json`` for the current weights."""
-        val = self.validate()
+    def export(self, val: dict[str, float] | None = None, *, name: str = "model") -> dict[str, Any]:
+        """Write ``<name>.safetensors`` and its card (``card.json`` for ``model``, else
+        ``<name>.json``) for the current weights; ``val``: their validation figures
+        (default: computed now). ``fit`` writes ``model`` (the last step) at the end and
+        ``best`` (the step with the best validation AP so far) after each validation."""
+        val = self.validate() if val is None else val
         card: dict[str, Any] = {
             "name": f"orbitgrasp-{self.config.preset}",
             "version": f"step-{self.step}",
@@ -378,6 +393,7 @@ class Trainer:
             "parameters": self.model.num_parameters(),
             "config": config_to_dict(self.model.config),
             "training": {**self.config.to_dict(), "edge_precision": self.edge_precision, "steps_done": self.step, "wall_s": round(self.elapsed_s, 1),
+                         "best_step": self.best_step, "best_val_ap": self.best_ap,
                          "hardware": _hardware(self.device)},
             "gripper": self.data_info["gripper"],
             "data": self.data_info,
@@ -385,10 +401,11 @@ class Trainer:
             "validation": val,
         }
         meta = {"name": card["name"], "version": card["version"], "card": json.dumps(card, sort_keys=True)}
-        path = save_weights(self.model, self.out / "model.safetensors", metadata=meta)
+        path = save_weights(self.model, self.out / f"{name}.safetensors", metadata=meta)
         card["sha256"] = sha256_file(path)
         card["tensor_sha256"] = tensor_checksum(path)
-        (self.out / "card.json").write_text(json.dumps(card, indent=2) + "\n")
+        card_name = "card.json" if name == "model" else f"{name}.json"
+        (self.out / card_name).write_text(json.dumps(card, indent=2) + "\n")
         return card
 
 
