@@ -3,8 +3,9 @@
 One round: a fresh pile or packed scene of ``objects_per_round`` objects; then, until
 the table is clear or ``max_consecutive_failures`` grasps in a row have failed (or the
 planner finds nothing, or raises): observe (a new random camera per attempt, or the 3
-fixed cameras), plan, execute the best grasp, remove the held body and anything that left
-the workspace, wait for the rest to settle.
+fixed cameras), plan, execute the grasp the policy picks (:mod:`.policy`: the planner's
+best by default), remove the held body and anything that left the workspace, wait for the
+rest to settle. A policy may look again from a new camera before acting (``review`` rows).
 
 Two perception protocols: ``orbitgrasp`` (the default: back-projected depth with 0.5 mm
 point noise, the OrbitGrasp camera) and ``vgn`` (VGN / EdgeGrasp: 0.8 mm depth noise, the
@@ -62,6 +63,7 @@ from .execution import ExecutionConfig, GraspOutcome, execute_grasp
 from .hand import Hand, resolve_hand_urdf
 from .objects import ObjectSet, resolve
 from .plan_types import GraspPlanner
+from .policy import GraspPolicy
 from .planners import make_planner
 from .scene import TABLE_HEIGHT, Scene
 from .tsdf import observe_tsdf
@@ -116,6 +118,9 @@ class BenchmarkConfig:
     # TSDF fusion, the VGN crop, and up to `reviews` new views when nothing is found)
     protocol: str = "orbitgrasp"
     reviews: int | None = None  # None: 3 with the vgn protocol, else 0
+    # which grasp is executed and when the robot looks again first (simulator.policy):
+    # "best" (the planner's first grasp) or "reference" (the OrbitGrasp paper's policy)
+    policy: str = "best"
     gui: bool = False  # show the PyBullet GUI (one run at a time)
     save_images: bool = False  # draw each attempt into <out>/images (figures.save_attempt_image)
     execution: ExecutionConfig = field(default_factory=ExecutionConfig)
@@ -135,6 +140,7 @@ class BenchmarkConfig:
             raise ValueError("rounds and runs must be >= 1")
         if self.gripper not in GRIPPERS:
             raise ValueError(f"gripper must be one of {', '.join(sorted(GRIPPERS))}, got {self.gripper!r}")
+        GraspPolicy(self.policy)  # refuses unknown names
 
     @property
     def max_reviews(self) -> int:
@@ -327,7 +333,8 @@ def run_round(
     hand = Hand(world, bench.spec, urdf=bench.hand_urdf)
     static = {scene.table}
     placed = len(scene.object_bodies())
-    removed = successes = n_attempts = failures_in_row = reviews = rows = 0
+    removed = successes = n_attempts = failures_in_row = reviews = asked = rows = 0
+    policy = GraspPolicy(config.policy)
     end = "cleared"
     perceive = observe_tsdf if config.protocol == "vgn" else observe
     while scene.object_bodies():
@@ -368,7 +375,16 @@ def run_round(
             end = "no_grasp"
             break
         reviews = 0
-        best = grasps.take(np.array([0]))
+        if policy.wants_another_view(grasps, config.scene, asked):  # a new view, not an attempt
+            attempts.append(AttemptRecord(run, rnd, rows, "review", float(np.max(grasps.qualities)), 0.0, 0.0,
+                                          0.0, 0.0, 0.0, "", len(grasps), len(obs.points)))
+            timing.append(TimingRecord(run, rnd, rows, t2 - t0, t1 - t0, t2 - t1))
+            draw(rows, obs, grasps, "review")
+            rows += 1
+            asked += 1
+            continue
+        asked = 0
+        best = grasps.take(np.array([policy.choose(grasps, config.scene)]))
         names = dict(scene.body_names)
         outcome = execute_grasp(
             world, hand, best.poses[0], static_bodies=static, remove=scene.remove_object, config=config.execution
@@ -551,7 +567,8 @@ def _check_resumable(out: Path, record: dict[str, Any]) -> None:
         return
     old = json.loads(path.read_text())
     mine = {**record, "benchmark": {k: v for k, v in record["benchmark"].items() if k not in ("rounds", "runs")}}
-    theirs = {**old, "benchmark": {k: v for k, v in old.get("benchmark", {}).items() if k not in ("rounds", "runs")}}
+    earlier = {"policy": "best", **old.get("benchmark", {})}  # folders from before the policy setting
+    theirs = {**old, "benchmark": {k: v for k, v in earlier.items() if k not in ("rounds", "runs")}}
     if _jsonable(mine) != _jsonable(theirs):
         raise ValueError(f"{out} holds a benchmark with other settings (config.json); use another --out")
 

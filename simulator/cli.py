@@ -13,6 +13,8 @@ from typing import Any
 
 from orbitgrasp.model.grasp import GRIPPERS
 
+from .policy import POLICIES
+
 __all__ = ["benchmark_main", "benchmark_parser", "datagen_main", "datagen_parser", "prepare_main"]
 
 
@@ -45,10 +47,15 @@ def benchmark_parser() -> argparse.ArgumentParser:
     p.add_argument("--gripper", choices=sorted(GRIPPERS), default="panda",
                    help="the simulated hand and the geometry the planner decodes grasps for (default panda)")
     p.add_argument("--planner", default="model",
-                   help="'model' (bundled weights), 'baseline', a .safetensors path, or a service URL")
+                   help="'model' (the bundled default), 'model:robotiq_2f85' (the bundled 2F-85 model), "
+                   "'baseline', a .safetensors path, or a service URL")
     p.add_argument("--protocol", choices=["orbitgrasp", "vgn"], default="orbitgrasp",
                    help="perception: 'orbitgrasp' (back-projected depth, point noise; default) or 'vgn' (depth "
                    "noise, TSDF fusion, the VGN crop, up to 3 new views when nothing is found)")
+    p.add_argument("--policy", choices=list(POLICIES), default="best",
+                   help="which grasp is executed: 'best' (the planner's first; default) or 'reference' (the "
+                   "OrbitGrasp paper's: pile, the best, looking again up to twice while it is below 0.95; packed, "
+                   "above 0.98 (else 0.95) the best within 1 cm of the highest)")
     p.add_argument("--camera", choices=["orbitgrasp", "edgegrasp"], default=None,
                    help="single-view camera distribution (default: the protocol's, orbitgrasp / edgegrasp)")
     p.add_argument("--noise", type=float, default=None,
@@ -128,6 +135,7 @@ def benchmark_main(argv: Sequence[str] | None = None) -> int:
         noise_std=args.noise if args.noise is not None else (0.0008 if args.protocol == "vgn" else 0.0005),
         camera=args.camera or ("edgegrasp" if args.protocol == "vgn" else "orbitgrasp"),
         protocol=args.protocol,
+        policy=args.policy,
         gui=args.gui,
         save_images=args.save_images,
     )

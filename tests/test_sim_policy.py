@@ -1,0 +1,90 @@
+"""Grasp policies: which grasp is executed, and the new views a policy asks for, which are
+``review`` rows and not attempts. A real PyBullet round with the geometric baseline."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from orbitgrasp.model.detection import Grasps
+from orbitgrasp.simulator.benchmark import BenchmarkConfig, run_benchmark
+from orbitgrasp.simulator.policy import GraspPolicy
+from orbitgrasp.simulator.planners import make_planner
+
+
+def _grasps(qualities, heights) -> Grasps:
+    g = len(qualities)
+    pos = np.zeros((g, 3))
+    pos[:, 2] = heights
+    return Grasps(positions=pos, rotations=np.tile(np.eye(3), (g, 1, 1)), widths=np.full(g, 0.08),
+                  qualities=np.asarray(qualities, float), contacts=pos.copy(), normals=np.tile([1.0, 0, 0], (g, 1)),
+                  scene_index=np.arange(g))
+
+
+def test_best_executes_the_planners_first_grasp_and_never_looks_again():
+    g = _grasps([0.6, 0.99], [0.05, 0.2])
+    best = GraspPolicy()
+    assert best.choose(g, "packed") == 0 and best.choose(g, "pile") == 0
+    assert not best.wants_another_view(g, "pile", 0)
+
+
+def test_reference_pile_takes_the_argmax_and_looks_again_below_095_at_most_twice():
+    ref = GraspPolicy("reference")
+    g = _grasps([0.6, 0.9, 0.7], [0.3, 0.05, 0.1])
+    assert ref.choose(g, "pile") == 1
+    assert [ref.wants_another_view(g, "pile", r) for r in range(3)] == [True, True, False]
+    assert not ref.wants_another_view(_grasps([0.96], [0.1]), "pile", 0)
+    assert not ref.wants_another_view(g, "packed", 0)  # packed never looks again
+
+
+def test_reference_packed_prefers_confident_grasps_near_the_top():
+    ref = GraspPolicy("reference")
+    # above 0.98: indices 1 (z 0.10), 2 (z 0.155) and 3 (z 0.16): within 1 cm of the top, 2 is better than 3
+    g = _grasps([0.97, 0.999, 0.995, 0.985, 0.5], [0.3, 0.10, 0.155, 0.16, 0.4])
+    assert ref.choose(g, "packed") == 2
+    # none above 0.98: the 0.95 tier decides (index 0 is highest among 0 and 1)
+    assert ref.choose(_grasps([0.96, 0.97, 0.5], [0.2, 0.1, 0.3]), "packed") == 0
+    # none above 0.95: all grasps, the highest TCP
+    assert ref.choose(_grasps([0.6, 0.9, 0.7], [0.3, 0.05, 0.1]), "packed") == 0
+    with pytest.raises(ValueError, match="policy"):
+        GraspPolicy("greedy")
+
+
+class Unsure:
+    """The baseline's grasps with every quality set to 0.9 (below the pile policy's 0.95)."""
+
+    def __init__(self):
+        self.inner, self.calls = make_planner("baseline"), 0
+        self.name = "unsure"
+
+    def plan(self, points, camera_position, *, table_height):
+        self.calls += 1
+        result = self.inner.plan(points, camera_position, table_height=table_height)
+        result.grasps = replace(result.grasps, qualities=np.full(len(result.grasps), 0.9))
+        return result
+
+
+def test_a_new_view_is_a_review_row_not_an_attempt(tmp_path, monkeypatch):
+    from orbitgrasp.simulator import benchmark as bench_module
+
+    planner = Unsure()
+    monkeypatch.setattr(bench_module, "make_planner", lambda *a, **k: planner)
+    config = BenchmarkConfig(scene="pile", rounds=1, seed=3, policy="reference")
+    summary = run_benchmark(config, "unsure", out=tmp_path, workers=1, progress=False)
+    rows = list(csv.DictReader((tmp_path / "grasps.csv").open()))
+    kinds = [r["outcome"] for r in rows]
+    executed = [k for k in kinds if k not in ("review", "no_grasp")]
+    assert executed and summary.attempts == len(executed)
+    # before every executed grasp, exactly two new views (0.9 < 0.95 each time)
+    i = 0
+    for k in kinds:
+        if k == "review":
+            i += 1
+        elif k != "no_grasp":
+            assert i == 2, kinds
+            i = 0
+    assert all(float(r["quality"]) == pytest.approx(0.9) for r in rows if r["outcome"] == "review")
+    assert planner.calls == len(rows)  # one plan per view
