@@ -175,6 +175,9 @@ def datagen_parser() -> argparse.ArgumentParser:
                    "a killed job loses the shards in progress)")
     p.add_argument("--points-per-object", type=int, default=20)
     p.add_argument("--orientations", type=int, default=36)
+    p.add_argument("--contact-sampling", choices=["fps", "normal_weighted"], default="fps",
+                   help="how each object's contacts are drawn: farthest-point sampling (default) or weighted by "
+                   "1 - |n_z| + 0.03, favouring side faces (the OrbitGrasp paper's code)")
     p.add_argument("--gripper", choices=sorted(GRIPPERS), default="panda",
                    help="the simulated hand and the geometry the labels are for (default panda)")
     p.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
@@ -205,6 +208,7 @@ def datagen_main(argv: Sequence[str] | None = None) -> int:
         scenes_per_shard=args.scenes_per_shard,
         points_per_object=args.points_per_object,
         orientations=args.orientations,
+        contact_sampling=args.contact_sampling,
         gripper=args.gripper,
     )
     # SIGTERM (kill, a scheduler's stop) unwinds like Ctrl-C: the workers are stopped and

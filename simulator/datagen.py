@@ -101,8 +101,15 @@ class DatagenConfig:
     noise_std: float = 0.0008
     std_ratio: float = 3.0
     camera: str = "orbitgrasp"
+    # how an object's contacts are drawn: "fps" (farthest-point sampling over its points) or
+    # "normal_weighted" (without replacement, weighted by 1 - |n_z| + 0.03, favouring side
+    # faces, as the OrbitGrasp paper's code does)
+    contact_sampling: str = "fps"
 
     def __post_init__(self) -> None:
+        if self.contact_sampling not in CONTACT_SAMPLINGS:
+            raise ValueError(f"contact_sampling must be one of {', '.join(CONTACT_SAMPLINGS)}, "
+                             f"got {self.contact_sampling!r}")
         if self.scene not in ("pile", "packed"):
             raise ValueError(f"scene must be 'pile' or 'packed', got {self.scene!r}")
         if self.view not in ("single", "multi"):
@@ -174,6 +181,26 @@ def _camera_dict(camera: Camera) -> dict[str, Any]:
     }
 
 
+#: The contact samplers of :class:`DatagenConfig`.
+CONTACT_SAMPLINGS = ("fps", "normal_weighted")
+
+
+def _sample_contacts(
+    points: torch.Tensor, normals: np.ndarray, k: int, kind: str, rng: np.random.Generator
+) -> torch.Tensor:
+    """Indices of ``k`` of an object's ``(M, 3)`` points to label (all of them, in index
+    order, when ``M <= k``): FPS from a random start, or drawn without replacement with
+    weights ``1 - |n_z| + 0.03`` (``normals`` ``(M, 3)``, unit)."""
+    m = points.shape[0]
+    if kind == "normal_weighted":
+        if k >= m:
+            return torch.arange(m)
+        w = 1.0 - np.abs(np.asarray(normals, np.float64)[:, 2]) + 0.03
+        return torch.from_numpy(np.sort(rng.choice(m, size=k, replace=False, p=w / w.sum())))
+    start = int(rng.integers(m))
+    return torch.arange(m) if k >= m else farthest_point_sampling(points, k, start=start)
+
+
 def _object_points(cloud_points: np.ndarray, obs_points: np.ndarray, obs_bodies: np.ndarray) -> np.ndarray:
     """Body id under each preprocessed point: that of its nearest observed point."""
     _, idx = cKDTree(obs_points).query(cloud_points, k=1)
@@ -241,9 +268,7 @@ def label_scene(
             continue
         pts = torch.from_numpy(cloud.points[rows]).double()
         k = min(config.points_per_object, rows.size)
-        start = int(rng.integers(rows.size))
-        # An object with no more points than wanted gives all of them, in index order.
-        chosen = torch.arange(rows.size) if k >= rows.size else farthest_point_sampling(pts, k, start=start)
+        chosen = _sample_contacts(pts, cloud.normals[rows], k, config.contact_sampling, rng)
         contacts = pts[chosen]
         normals = torch.from_numpy(cloud.normals[rows[chosen]]).double()
         normals = normals / normals.norm(dim=1, keepdim=True)
@@ -497,7 +522,8 @@ def run_datagen(
     out.mkdir(parents=True, exist_ok=True)
     previous = recorded_config(out)
     if previous is not None:
-        previous = {"gripper": "panda", **previous}  # jobs recorded before the setting were Panda jobs
+        # jobs recorded before these settings were Panda jobs with FPS contacts
+        previous = {"gripper": "panda", "contact_sampling": "fps", **previous}
     if previous is None:
         _write_json(out / "config.json", config.to_dict())
     elif previous != config.to_dict():

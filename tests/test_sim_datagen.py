@@ -403,9 +403,33 @@ def test_labels_for_the_robotiq_2f85_are_decoded_for_its_hand(tmp_path: Path) ->
     assert config.to_dict()["gripper"] == "robotiq_2f85"
 
 
+def test_normal_weighted_contacts_favour_side_faces() -> None:
+    """On a cube seen from above (one top face, four sides), FPS spreads contacts over the
+    points; the weighted sampler (1 - |n_z| + 0.03) takes the sides about 33 times as often
+    per point as the top."""
+    from orbitgrasp.simulator.datagen import _sample_contacts
+
+    g = np.linspace(-0.02, 0.02, 9)
+    u, v = (a.ravel() for a in np.meshgrid(g, g))
+    top = np.stack([u, v, np.full_like(u, 0.02)], 1)
+    side = np.stack([np.full_like(u, 0.02), u, v], 1)
+    pts = torch.from_numpy(np.concatenate([top, side]))
+    nrm = np.concatenate([np.tile([0.0, 0, 1], (len(top), 1)), np.tile([1.0, 0, 0], (len(side), 1))])
+    rng = np.random.default_rng(0)
+    picks = np.concatenate([_sample_contacts(pts, nrm, 20, "normal_weighted", rng).numpy() for _ in range(50)])
+    on_side = (picks >= len(top)).mean()
+    assert on_side > 0.9  # 33 : 1 weights over equal areas, without replacement
+    for kind in ("fps", "normal_weighted"):
+        chosen = _sample_contacts(pts, nrm, 20, kind, np.random.default_rng(1))
+        assert len(set(chosen.tolist())) == 20  # distinct points
+        np.testing.assert_array_equal(_sample_contacts(pts[:5], nrm[:5], 20, kind, rng).numpy(), np.arange(5))
+    with pytest.raises(ValueError, match="contact_sampling"):
+        DatagenConfig(contact_sampling="uniform")
+
+
 def test_a_job_recorded_before_the_gripper_setting_resumes_as_a_panda_job(tmp_path: Path) -> None:
     config = DatagenConfig(scene="packed", scenes=1, seed=4)
-    old = {k: v for k, v in config.to_dict().items() if k != "gripper"}
+    old = {k: v for k, v in config.to_dict().items() if k not in ("gripper", "contact_sampling")}
     (tmp_path / "config.json").write_text(json.dumps(old))
     manifest = run_datagen(config, tmp_path, workers=1, progress=False)
     assert manifest["gripper"]["name"] == "panda"
