@@ -23,17 +23,36 @@ from .detection import Detector
 from .grasp import GRIPPERS
 from .weights_io import WeightsError, load_weights, sha256_file, tensor_checksum
 
-__all__ = ["DEFAULT_CARD", "DEFAULT_WEIGHTS", "default_card", "load_detector"]
+__all__ = ["BUNDLED_MODELS", "DEFAULT_CARD", "DEFAULT_WEIGHTS", "bundled_model", "default_card", "load_detector"]
 
-#: The shipped, trained default weights.
-DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "default.safetensors"
+_WEIGHTS_DIR = Path(__file__).parent / "weights"
+#: The shipped, trained default weights (Franka Panda hand).
+DEFAULT_WEIGHTS = _WEIGHTS_DIR / "default.safetensors"
 #: Their model card.
-DEFAULT_CARD = Path(__file__).parent / "weights" / "default.json"
+DEFAULT_CARD = _WEIGHTS_DIR / "default.json"
+
+#: The bundled models by name: ``default`` (trained on Panda labels) and ``robotiq_2f85``
+#: (fine-tuned from it on Robotiq 2F-85 labels). Each is ``<name>.safetensors`` with its
+#: card ``<name>.json`` in ``model/weights``.
+BUNDLED_MODELS = ("default", "robotiq_2f85")
 
 
-def default_card() -> dict[str, Any]:
-    """The bundled model's card (:data:`DEFAULT_CARD`), as stored."""
-    return json.loads(DEFAULT_CARD.read_text())
+def bundled_model(name: str = "default") -> tuple[Path, Path]:
+    """``(weights, card)`` of a bundled model.
+
+    Raises:
+        ValueError: not one of :data:`BUNDLED_MODELS`.
+    """
+    if name not in BUNDLED_MODELS:
+        raise ValueError(f"no bundled model {name!r}; bundled: {', '.join(BUNDLED_MODELS)}")
+    if name == "default":
+        return DEFAULT_WEIGHTS, DEFAULT_CARD
+    return _WEIGHTS_DIR / f"{name}.safetensors", _WEIGHTS_DIR / f"{name}.json"
+
+
+def default_card(name: str = "default") -> dict[str, Any]:
+    """A bundled model's card (default: :data:`DEFAULT_CARD`), as stored."""
+    return json.loads(bundled_model(name)[1].read_text())
 
 
 def _trained_gripper(card: dict[str, Any]) -> str:
@@ -48,9 +67,10 @@ def _trained_gripper(card: dict[str, Any]) -> str:
 
 
 def load_detector(
-    path: Path | None = None, *, device: str = "cpu", precision: str = "fp32"
+    path: Path | None = None, *, model: str = "default", device: str = "cpu", precision: str = "fp32"
 ) -> tuple[Detector, dict[str, Any]]:
-    """The detector for the weights at ``path`` (default: the bundled model) and its model card.
+    """The detector for the weights at ``path`` (default: the bundled ``model``, one of
+    :data:`BUNDLED_MODELS`) and its model card.
 
     ``precision`` is that of the network's per-edge matmuls (``fp32``, ``bf16`` or ``auto``:
     bf16 only where the hardware has bf16 matmuls, :func:`orbitgrasp.model.cpu.resolve_precision`);
@@ -59,8 +79,9 @@ def load_detector(
 
     The card has at least ``name``, ``version``, ``trained``, ``parameters``, ``config``,
     ``sha256`` (of the file), ``tensor_sha256`` (of its tensors alone) and ``gripper`` (the
-    preset its training labels were for, the service's default gripper). For the bundled model it is :data:`DEFAULT_CARD`; for other files it
-    is built from the file's metadata (``metadata`` holds all of it).
+    preset its training labels were for, the service's default gripper). For a bundled
+    model it is its stored card (:func:`default_card`); for other files it is built from
+    the file's metadata (``metadata`` holds all of it).
 
     Raises:
         FileNotFoundError: the weights do not exist.
@@ -68,15 +89,18 @@ def load_detector(
             file is not an OrbitGrasp network.
     """
     bundled = path is None
-    path = Path(path) if path is not None else DEFAULT_WEIGHTS
+    card_path = None
+    if bundled:
+        path, card_path = bundled_model(model)
+    path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"model weights not found: {path}")
     digest = sha256_file(path)
-    if bundled:
-        card = default_card()
+    if card_path is not None:
+        card = json.loads(card_path.read_text())
         if card.get("sha256") != digest:
             raise WeightsError(
-                f"{path} does not match its model card {DEFAULT_CARD.name} "
+                f"{path} does not match its model card {card_path.name} "
                 f"(sha256 {digest}, the card says {card.get('sha256')})"
             )
     network, metadata = load_weights(path)

@@ -16,12 +16,23 @@ if TYPE_CHECKING:
     import numpy as np
 
 
-def _serve(args: argparse.Namespace) -> int:
-    from orbitgrasp.service.server import serve
+def serve_settings(args: argparse.Namespace):
+    """The service :class:`~orbitgrasp.service.settings.Settings` of ``orbitgrasp serve``'s
+    options over the environment; ``--model`` is a bundled model's name or a weights file."""
+    from orbitgrasp.model.default import BUNDLED_MODELS
     from orbitgrasp.service.settings import Settings
 
     overrides = {k: v for k, v in vars(args).items() if k in Settings.model_fields and v is not None}
-    serve(Settings(**overrides))
+    if args.model is not None and args.model not in BUNDLED_MODELS:
+        overrides.pop("model")
+        overrides["model_path"] = Path(args.model)
+    return Settings(**overrides)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from orbitgrasp.service.server import serve
+
+    serve(serve_settings(args))
     return 0
 
 
@@ -77,8 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve = sub.add_parser("serve", help="start the inference service (default 127.0.0.1:8000)")
     serve.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
     serve.add_argument("--port", type=int, default=None, help="port (default 8000)")
-    serve.add_argument("--model", dest="model_path", type=Path, default=None,
-                       help="weights (.safetensors); default: the bundled model")
+    serve.add_argument("--model", default=None, metavar="NAME_OR_PATH",
+                       help="a bundled model (default, robotiq_2f85) or a weights file (.safetensors); "
+                       "default: the bundled default")
     serve.add_argument("--device", choices=["cpu", "cuda"], default=None)
     serve.add_argument("--precision", choices=["fp32", "bf16", "auto"], default=None,
                        help="the network's per-edge matmuls (default fp32; auto: bf16 only with AMX/AVX512-BF16)")

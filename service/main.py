@@ -170,7 +170,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
             torch.set_num_threads(settings.torch_threads)
         app.state.ready = False
-        detector, card = await asyncio.to_thread(load_detector, settings.model_path, device=settings.device, precision=settings.precision)
+        detector, card = await asyncio.to_thread(load_detector, settings.model_path, model=settings.model, device=settings.device, precision=settings.precision)
         card = {**card, "device": settings.device}
         predictor = Predictor.from_settings(detector, card, settings, metrics=metrics)
         app.state.predictor = predictor

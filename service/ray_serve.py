@@ -57,7 +57,7 @@ class GraspDeployment:
 
         self.settings = Settings(**(settings or {}))
         s = self.settings
-        detector, card = load_detector(s.model_path, device=s.device, precision=s.precision)
+        detector, card = load_detector(s.model_path, model=s.model, device=s.device, precision=s.precision)
         self.card = {**card, "device": s.device}
         self.predictor = Predictor.from_settings(detector, self.card, s, metrics=Metrics())
         self.body_budget = codec.BodyBudget(s.max_inflight_body_bytes, s.retry_after_s)

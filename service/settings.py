@@ -25,7 +25,12 @@ class Settings(BaseSettings):
     host: str = Field("127.0.0.1", description="bind address; 127.0.0.1 unless in a container")
     port: int = Field(8000, ge=0, le=65535)
     grpc_port: int | None = Field(None, ge=0, le=65535, description="also serve gRPC on host:grpc_port")
-    model_path: Path | None = Field(None, description="weights (.safetensors); None: the bundled model")
+    model: Literal["default", "robotiq_2f85"] = Field(
+        "default",
+        description="the bundled model to serve: default (Franka Panda labels) or robotiq_2f85 (fine-tuned on "
+        "Robotiq 2F-85 labels; its grasps are for that hand unless a request names another); unused with model_path",
+    )
+    model_path: Path | None = Field(None, description="weights (.safetensors) to serve instead of a bundled model")
     device: Literal["cpu", "cuda"] = "cpu"
     precision: Literal["fp32", "bf16", "auto"] = Field(
         "fp32",

@@ -129,7 +129,7 @@ def benchmark_main(argv: Sequence[str] | None = None) -> int:
         runs=args.runs,
         seed=args.seed,
         split=args.split,
-        objects=str(args.objects) if args.objects is not None else None,
+        objects=str(args.objects.resolve()) if args.objects is not None else None,  # absolute: folders compare by it
         hand=args.hand,
         gripper=args.gripper,
         noise_std=args.noise if args.noise is not None else (0.0008 if args.protocol == "vgn" else 0.0005),

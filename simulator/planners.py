@@ -146,11 +146,13 @@ class ModelPlanner:
             with ``weights`` (default: the bundled model) on ``device``.
         config: detection thresholds (default :class:`DetectionConfig`: quality >= 0.5,
             hands meeting the observed cloud dropped, ranked by quality;
-            ``rank_by="height"`` is the reference benchmark policy).
+            ``rank_by="height"`` is the reference benchmark policy; the gripper the
+            model was trained for, its card's ``gripper``).
             Its ``table_height`` is replaced by the one passed to :meth:`plan`.
         num_centers: k neighbourhood centres.
         device: where a loaded network runs.
-        weights: a ``.safetensors`` file to load instead of the bundled model.
+        weights: a ``.safetensors`` file to load instead of a bundled model.
+        model: the bundled model to load without ``weights`` (default ``"default"``).
         workspace: crop applied by the detector's preprocessing (default: the benchmark
             workspace, :meth:`PreprocessConfig.benchmark`); ``None`` keeps the detector's
             preprocessing as it is.
@@ -167,6 +169,7 @@ class ModelPlanner:
         num_centers: int = 10,
         device: str = "cpu",
         weights: str | Path | None = None,
+        model: str = "default",
         workspace: Workspace | None = BENCHMARK_WORKSPACE,
     ) -> None:
         self.card: dict[str, Any] | None = None
@@ -174,10 +177,10 @@ class ModelPlanner:
             from orbitgrasp.model.default import load_detector
 
             detector, self.card = load_detector(
-                None if weights is None else Path(weights), device=device
+                None if weights is None else Path(weights), model=model, device=device
             )
-        elif weights is not None:
-            raise ValueError("pass either a detector or weights, not both")
+        elif weights is not None or model != "default":
+            raise ValueError("pass either a detector or weights (or a bundled model), not both")
         if workspace is not None:
             detector = Detector(
                 detector.network,
@@ -186,10 +189,12 @@ class ModelPlanner:
                 device=detector.device,
             )
         self.detector = detector
-        self.config = config or DetectionConfig()
-        self.num_centers = num_centers
-        self.name = "model" if weights is None else f"model:{Path(weights).name}"
         trained_for = None if self.card is None else self.card.get("gripper")
+        # without a config, grasps are decoded for the hand the model was trained for
+        self.config = config or DetectionConfig(gripper=GRIPPERS.get(trained_for, DetectionConfig().gripper))
+        self.num_centers = num_centers
+        self.name = (f"model:{Path(weights).name}" if weights is not None
+                     else "model" if model == "default" else f"model:{model}")
         if trained_for is not None and GRIPPERS.get(trained_for) != self.config.gripper:
             log.warning("%s was trained for the %s gripper; its grasps are decoded for another one",
                         self.name, trained_for)
@@ -397,7 +402,8 @@ def _match_rows(contacts: np.ndarray, cloud: np.ndarray) -> np.ndarray:
 def make_planner(spec: str, *, gripper: GripperSpec | None = None, **kwargs: Any) -> GraspPlanner:
     """A planner from a spec string; ``kwargs`` go to its constructor.
 
-    - ``"model"``: :class:`ModelPlanner` with the bundled weights;
+    - ``"model"``: :class:`ModelPlanner` with the bundled default weights, ``"model:NAME"``
+      with the bundled model ``NAME`` (:data:`~orbitgrasp.model.default.BUNDLED_MODELS`);
     - ``"baseline"``: :class:`~orbitgrasp.simulator.baseline.BaselinePlanner`;
     - ``"http://..."`` or ``"https://..."``: :class:`HttpPlanner` for that service;
     - a path ending in ``.safetensors``: :class:`ModelPlanner` with those weights
@@ -418,6 +424,8 @@ def make_planner(spec: str, *, gripper: GripperSpec | None = None, **kwargs: Any
         kwargs["config"] = replace(config, gripper=gripper)
     if low == "model":
         return ModelPlanner(**kwargs)
+    if low.startswith("model:"):
+        return ModelPlanner(model=s.split(":", 1)[1], **kwargs)
     if low == "baseline":
         return BaselinePlanner(**kwargs)
     if low.startswith(("http://", "https://")):
@@ -428,6 +436,6 @@ def make_planner(spec: str, *, gripper: GripperSpec | None = None, **kwargs: Any
             raise FileNotFoundError(f"model weights not found: {path}")
         return ModelPlanner(weights=path, **kwargs)
     raise ValueError(
-        f"unknown planner {spec!r}: expected 'model', 'baseline', an http(s):// URL "
+        f"unknown planner {spec!r}: expected 'model', 'model:NAME', 'baseline', an http(s):// URL "
         "or a path to a .safetensors file"
     )

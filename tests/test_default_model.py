@@ -15,13 +15,20 @@ from orbitgrasp.model.testing import INVARIANT, POINTS, VECTORS, assert_equivari
 from orbitgrasp.model.weights_io import WeightsError, sha256_file, tensor_checksum
 
 
-def test_card_matches_the_weights():
-    card = default.default_card()
+@pytest.mark.parametrize("name", default.BUNDLED_MODELS)
+def test_card_matches_the_weights(name):
+    weights, _ = default.bundled_model(name)
+    card = default.default_card(name)
     assert card["trained"] is True
-    assert card["sha256"] == sha256_file(default.DEFAULT_WEIGHTS)
+    assert card["sha256"] == sha256_file(weights)
     for key in ("name", "version", "preset", "data", "training", "validation", "equivariance"):
         assert card[key], key
-    assert default.DEFAULT_WEIGHTS.stat().st_size <= 30 * 1024 * 1024
+    assert weights.stat().st_size <= 30 * 1024 * 1024
+    detector, served = default.load_detector(model=name)
+    assert served["gripper"] == card.get("gripper", "panda") == ("panda" if name == "default" else name)
+    assert detector.network.config == get_preset(card["preset"])
+    with pytest.raises(ValueError, match="bundled: default, robotiq_2f85"):
+        default.bundled_model("robotiq_3f")
 
 
 def test_load_detector_serves_the_card():
@@ -61,10 +68,11 @@ def test_a_damaged_file_is_refused(tmp_path, monkeypatch):
     assert tensor_checksum(damaged) != tensor_checksum(shipped)
 
 
+@pytest.mark.parametrize("name", default.BUNDLED_MODELS)
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
-def test_trained_weights_are_equivariant_on_a_real_neighbourhood(dtype):
+def test_trained_weights_are_equivariant_on_a_real_neighbourhood(dtype, name):
     """Coefficients rotate by Wigner D and orbit qualities stay the same, with the trained weights."""
-    detector, _ = default.load_detector()
+    detector, _ = default.load_detector(model=name)
     net = detector.network.to(dtype).eval()
     p, n, _ = synthetic_neighbourhoods(1, 400)
     with torch.no_grad():

@@ -106,6 +106,26 @@ def test_the_default_gripper_is_the_served_models(tmp_path) -> None:
     assert config(deeper, "robotiq_2f85").gripper == replace(ROBOTIQ_2F85, finger_depth=0.03)
 
 
+def test_the_bundled_2f85_model_is_served_benchmarked_and_decoded_for_its_hand() -> None:
+    import argparse
+
+    from orbitgrasp.cli import serve_settings
+    from orbitgrasp.model.detection import DetectionConfig
+    from orbitgrasp.simulator.planners import ModelPlanner, make_planner
+
+    settings = serve_settings(argparse.Namespace(model="robotiq_2f85", host=None, port=None))
+    assert settings.model == "robotiq_2f85" and settings.model_path is None
+    by_path = serve_settings(argparse.Namespace(model="runs/x/model.safetensors", host=None, port=None))
+    assert by_path.model == "default" and str(by_path.model_path) == "runs/x/model.safetensors"
+    planner = make_planner("model:robotiq_2f85")
+    assert planner.name == "model:robotiq_2f85" and planner.card["gripper"] == "robotiq_2f85"
+    assert planner.config.gripper == ROBOTIQ_2F85  # no config given: the model's hand
+    assert ModelPlanner(model="robotiq_2f85", config=DetectionConfig()).config.gripper == PANDA
+    assert make_planner("model").config.gripper == PANDA
+    with pytest.raises(ValueError, match="bundled"):
+        make_planner("model:robotiq_3f")
+
+
 def test_every_transport_takes_the_preset() -> None:
     from pydantic import ValidationError
 
