@@ -335,6 +335,9 @@ def run_round(
     placed = len(scene.object_bodies())
     removed = successes = n_attempts = failures_in_row = reviews = asked = rows = 0
     policy = GraspPolicy(config.policy)
+    # the most confident grasps of the views the policy looked past in this attempt: the
+    # scene has not moved since, so they are still valid grasps
+    held: tuple[Grasps, Observation] | None = None
     end = "cleared"
     perceive = observe_tsdf if config.protocol == "vgn" else observe
     while scene.object_bodies():
@@ -361,6 +364,16 @@ def run_round(
             break
         t2 = time.perf_counter()
         grasps = result.grasps if result is not None else None
+        fell_back = (grasps is None or len(grasps) == 0) and held is not None
+        if fell_back:
+            # a view the policy asked for found nothing: act on the earlier views
+            attempts.append(AttemptRecord(run, rnd, rows, "review", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, "", 0,
+                                          len(obs.points)))
+            timing.append(TimingRecord(run, rnd, rows, t2 - t0, t1 - t0, t2 - t1))
+            draw(rows, obs, None, "review")
+            rows += 1
+            grasps, obs = held
+            t0 = t1 = t2 = time.perf_counter()  # seen and planned in the earlier rows
         if grasps is None or len(grasps) == 0:
             again = reviews < config.max_reviews
             kind = "review" if again else "no_grasp"
@@ -375,7 +388,9 @@ def run_round(
             end = "no_grasp"
             break
         reviews = 0
-        if policy.wants_another_view(grasps, config.scene, asked):  # a new view, not an attempt
+        if not fell_back and policy.wants_another_view(grasps, config.scene, asked):  # a view, not an attempt
+            if held is None or np.max(grasps.qualities) > np.max(held[0].qualities):
+                held = (grasps, obs)
             attempts.append(AttemptRecord(run, rnd, rows, "review", float(np.max(grasps.qualities)), 0.0, 0.0,
                                           0.0, 0.0, 0.0, "", len(grasps), len(obs.points)))
             timing.append(TimingRecord(run, rnd, rows, t2 - t0, t1 - t0, t2 - t1))
@@ -383,7 +398,9 @@ def run_round(
             rows += 1
             asked += 1
             continue
-        asked = 0
+        if held is not None and np.max(held[0].qualities) > np.max(grasps.qualities):
+            grasps, obs = held  # an earlier view was more confident
+        held, asked = None, 0
         best = grasps.take(np.array([policy.choose(grasps, config.scene)]))
         names = dict(scene.body_names)
         outcome = execute_grasp(

@@ -8,7 +8,8 @@ positions), so the model, the service and the baseline are judged under the same
 - ``reference``: the clutter-removal policy of the OrbitGrasp paper's code.
   - pile: the grasp of highest quality; when that quality is below ``review_below``
     (0.95), look again from a new camera first, up to ``max_reviews`` (2) times in a row,
-    then execute the best grasp of the last view;
+    then execute the most confident grasp over the views taken (nothing has moved between
+    them; a new view that finds nothing falls back to the earlier ones);
   - packed: among the grasps above the first of ``thresholds`` that any grasp passes
     (0.98, then 0.95, else all of them), the one of highest quality within
     ``height_band`` (1 cm) below the highest TCP, which favours the top of the pile.

@@ -88,3 +88,48 @@ def test_a_new_view_is_a_review_row_not_an_attempt(tmp_path, monkeypatch):
             i = 0
     assert all(float(r["quality"]) == pytest.approx(0.9) for r in rows if r["outcome"] == "review")
     assert planner.calls == len(rows)  # one plan per view
+
+
+class Fading:
+    """The baseline's grasps with qualities 0.9, 0.8, 0.7 on an attempt's successive views
+    (or nothing on the second view, with ``empty_second``)."""
+
+    def __init__(self, empty_second: bool = False):
+        self.inner, self.calls, self.empty_second = make_planner("baseline"), 0, empty_second
+        self.name = "fading"
+
+    def plan(self, points, camera_position, *, table_height):
+        from orbitgrasp.simulator.plan_types import empty_grasps
+
+        view = self.calls % 3
+        self.calls += 1
+        result = self.inner.plan(points, camera_position, table_height=table_height)
+        if self.empty_second and view == 1:
+            result.grasps = empty_grasps()
+        else:
+            result.grasps = replace(result.grasps, qualities=np.full(len(result.grasps), 0.9 - 0.1 * view))
+        if self.empty_second and view == 1:
+            self.calls += 1  # the next attempt starts afresh
+        return result
+
+
+@pytest.mark.parametrize("empty_second", [False, True])
+def test_the_most_confident_view_is_acted_on_and_an_empty_view_falls_back(tmp_path, monkeypatch, empty_second):
+    from orbitgrasp.simulator import benchmark as bench_module
+
+    planner = Fading(empty_second)
+    monkeypatch.setattr(bench_module, "make_planner", lambda *a, **k: planner)
+    config = BenchmarkConfig(scene="pile", rounds=1, seed=3, policy="reference")
+    summary = run_benchmark(config, "fading", out=tmp_path, workers=1, progress=False)
+    rows = list(csv.DictReader((tmp_path / "grasps.csv").open()))
+    executed = [r for r in rows if r["outcome"] not in ("review", "no_grasp")]
+    assert executed and summary.attempts == len(executed)
+    # every executed grasp is the first view's (0.9), not a later, less confident one
+    assert all(float(r["quality"]) == pytest.approx(0.9) for r in executed)
+    kinds = [r["outcome"] for r in rows]
+    # per executed grasp: two review rows (the 0.9 view, then the 0.8 or the empty one) and the grasp
+    assert len(rows) == 3 * len(executed) + kinds.count("no_grasp")
+    reviews = [r for r in rows if r["outcome"] == "review"]
+    second = [float(r["quality"]) for r in reviews[1::2]]
+    assert second == pytest.approx([0.0 if empty_second else 0.8] * len(executed))
+    assert "no_grasp" not in kinds[:-1]  # an empty new view does not end the round
