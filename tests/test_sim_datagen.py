@@ -274,8 +274,8 @@ def test_default_sharding_is_one_scene_and_an_older_job_keeps_its_own(tmp_path: 
     assert datagen_main(argv) == 0
     want = json.loads((committed / "manifest.json").read_text())
     got = json.loads((old / "manifest.json").read_text())
-    # (recorded before the gripper setting: a Panda job)
-    assert got["config"] == {**want["config"], "gripper": "panda"} and got["shards"]["files"] == want["shards"]["files"]
+    # (recorded before the gripper and contact-sampling settings: a Panda job with FPS contacts)
+    assert got["config"] == {**want["config"], "gripper": "panda", "contact_sampling": "fps"} and got["shards"]["files"] == want["shards"]["files"]
     assert (got["shards"]["done"], got["shards"]["total"], got["shards"]["failed"]) == (6, 10, 0)
     w, g = want["settings"]["pile/single"], got["settings"]["pile/single"]
     for key in ("scenes", "labels", "positives", "executed_trials", "reasons"):
