@@ -8,6 +8,8 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from orbitgrasp.model.default import BUNDLED_MODELS
+
 __all__ = ["Settings"]
 
 
@@ -25,7 +27,7 @@ class Settings(BaseSettings):
     host: str = Field("127.0.0.1", description="bind address; 127.0.0.1 unless in a container")
     port: int = Field(8000, ge=0, le=65535)
     grpc_port: int | None = Field(None, ge=0, le=65535, description="also serve gRPC on host:grpc_port")
-    model: Literal["default", "robotiq_2f85"] = Field(
+    model: Literal[BUNDLED_MODELS] = Field(  # type: ignore[valid-type]
         "default",
         description="the bundled model to serve: default (Franka Panda labels) or robotiq_2f85 (fine-tuned on "
         "Robotiq 2F-85 labels; its grasps are for that hand unless a request names another); unused with model_path",

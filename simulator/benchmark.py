@@ -325,6 +325,17 @@ def run_round(
                            title=f"{config.scene}/{config.view}, run {run}, ")
         drawing_s += time.perf_counter() - t
 
+    def view_row(kind: str, obs: Observation, grasps: Grasps | None, seconds: tuple[float, ...]) -> None:
+        """Log a view that is not an attempt (``review`` or ``no_grasp``): the best quality
+        and the count of its grasps, its timing (total, observe, plan) and its picture."""
+        nonlocal rows
+        quality = float(np.max(grasps.qualities)) if grasps is not None else 0.0
+        attempts.append(AttemptRecord(run, rnd, rows, kind, quality, 0.0, 0.0, 0.0, 0.0, 0.0, "",
+                                      0 if grasps is None else len(grasps), len(obs.points)))
+        timing.append(TimingRecord(run, rnd, rows, *seconds))
+        draw(rows, obs, grasps, kind)
+        rows += 1
+
     t_round = time.perf_counter()
     world.reset()
     scene = Scene(world, bench.objects_root)
@@ -365,23 +376,13 @@ def run_round(
         t2 = time.perf_counter()
         grasps = result.grasps if result is not None else None
         fell_back = (grasps is None or len(grasps) == 0) and held is not None
-        if fell_back:
-            # a view the policy asked for found nothing: act on the earlier views
-            attempts.append(AttemptRecord(run, rnd, rows, "review", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, "", 0,
-                                          len(obs.points)))
-            timing.append(TimingRecord(run, rnd, rows, t2 - t0, t1 - t0, t2 - t1))
-            draw(rows, obs, None, "review")
-            rows += 1
+        if fell_back:  # a view the policy asked for found nothing: act on the earlier views
+            view_row("review", obs, None, (t2 - t0, t1 - t0, t2 - t1))
             grasps, obs = held
             t0 = t1 = t2 = time.perf_counter()  # seen and planned in the earlier rows
         if grasps is None or len(grasps) == 0:
             again = reviews < config.max_reviews
-            kind = "review" if again else "no_grasp"
-            attempts.append(AttemptRecord(run, rnd, rows, kind, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, "", 0,
-                                          len(obs.points)))
-            timing.append(TimingRecord(run, rnd, rows, t2 - t0, t1 - t0, t2 - t1))
-            draw(rows, obs, None, kind)
-            rows += 1
+            view_row("review" if again else "no_grasp", obs, None, (t2 - t0, t1 - t0, t2 - t1))
             if again:  # a new view, which is not an attempt
                 reviews += 1
                 continue
@@ -391,11 +392,7 @@ def run_round(
         if not fell_back and policy.wants_another_view(grasps, config.scene, asked):  # a view, not an attempt
             if held is None or np.max(grasps.qualities) > np.max(held[0].qualities):
                 held = (grasps, obs)
-            attempts.append(AttemptRecord(run, rnd, rows, "review", float(np.max(grasps.qualities)), 0.0, 0.0,
-                                          0.0, 0.0, 0.0, "", len(grasps), len(obs.points)))
-            timing.append(TimingRecord(run, rnd, rows, t2 - t0, t1 - t0, t2 - t1))
-            draw(rows, obs, grasps, "review")
-            rows += 1
+            view_row("review", obs, grasps, (t2 - t0, t1 - t0, t2 - t1))
             asked += 1
             continue
         if held is not None and np.max(held[0].qualities) > np.max(grasps.qualities):

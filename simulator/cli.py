@@ -163,6 +163,8 @@ def benchmark_main(argv: Sequence[str] | None = None) -> int:
 
 
 def datagen_parser() -> argparse.ArgumentParser:
+    from .datagen import CONTACT_SAMPLINGS
+
     p = argparse.ArgumentParser(
         prog="orbitgrasp datagen",
         description="Label orbit grasps in simulation into resumable shards (rerun to resume).",
@@ -175,7 +177,7 @@ def datagen_parser() -> argparse.ArgumentParser:
                    "a killed job loses the shards in progress)")
     p.add_argument("--points-per-object", type=int, default=20)
     p.add_argument("--orientations", type=int, default=36)
-    p.add_argument("--contact-sampling", choices=["fps", "normal_weighted"], default="fps",
+    p.add_argument("--contact-sampling", choices=list(CONTACT_SAMPLINGS), default="fps",
                    help="how each object's contacts are drawn: farthest-point sampling (default) or weighted by "
                    "1 - |n_z| + 0.03, favouring side faces (the OrbitGrasp paper's code)")
     p.add_argument("--gripper", choices=sorted(GRIPPERS), default="panda",
