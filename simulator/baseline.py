@@ -12,7 +12,9 @@ learned quality, each candidate is scored against the observed cloud in its hand
   :class:`CollisionConfig`: the fingers, the gap behind the pads and the 20 cm hand body,
   swept back along the approach by ``approach_clearance``, hold no cloud point (points
   within ``table_margin`` of the table are the table's) and stay above the table. As in
-  the detector, only the ``max_checks`` best candidates (by quality) are checked.
+  the detector, only the ``max_checks`` best candidates (by quality) are checked, and
+  ``collision=None`` turns the stage off (``approach_clearance=0``: the grasp pose only),
+  so that both planners can be run under the same filter.
 - **support** (hard, then soft): at least ``min_points_between`` points in the closing
   region (between the pads: ``|y| < max_opening / 2``, pad depth along ``z``, finger
   width along ``x``); more points score higher up to ``target_points_between``.
@@ -72,9 +74,10 @@ class BaselineConfig:
         orbit_samples: approach directions per contact (evenly spaced, random phase).
         min_contact_height: contacts lie more than this above the table.
         min_angle_to_up_deg: approaches at most this far from world +z are dropped.
-        collision: the hand-versus-cloud-and-table check (the detector's default); its
-            ``table_margin`` also says which cloud points are the table (no support,
-            no antipodal partner).
+        collision: the hand-versus-cloud-and-table check (the detector's default), or
+            ``None`` for none (as ``DetectionConfig.collision``). Its ``table_margin``
+            (the default's without a check) also says which cloud points are the table
+            (no support, no antipodal partner).
         max_neighbors: at most this many cloud points (the nearest to the TCP) are
             looked at per contact for support and antipodality.
         min_points_between: fewer points between the pads reject the candidate.
@@ -97,7 +100,7 @@ class BaselineConfig:
     orbit_samples: int = 18
     min_contact_height: float = 0.01
     min_angle_to_up_deg: float = 75.0
-    collision: CollisionConfig = field(default_factory=CollisionConfig)
+    collision: CollisionConfig | None = field(default_factory=CollisionConfig)
     max_neighbors: int = 1024
     min_points_between: int = 3
     target_points_between: int = 20
@@ -127,6 +130,11 @@ class BaselineConfig:
             raise ValueError("occluded_antipodal_credit must lie in [0, 1]")
         if self.top_k is not None and self.top_k < 1:
             raise ValueError(f"top_k must be >= 1, got {self.top_k}")
+
+    def table_margin(self) -> float:
+        """Cloud points less than this above the table are the table's (metres): the
+        collision check's ``table_margin``, or the default check's when it is off."""
+        return (self.collision or CollisionConfig()).table_margin
 
     def pad_radius(self) -> float:
         """Radius about the TCP that holds the closing region (after the largest backoff)."""
@@ -224,6 +232,9 @@ def score_candidates(
         dim=-1,
     )
     quality = (terms @ weights).clamp(0.0, 1.0)
+    if config.collision is None:
+        quality = quality.masked_fill(~valid, 0.0)
+        return _Scores(quality=quality, valid=valid, positions=positions, rotations=rotations, collisions=0)
     free, collisions = collision_filter(
         quality.masked_fill(~valid, -1.0).flatten().numpy(),
         positions.reshape(-1, 3).numpy(),
@@ -276,7 +287,7 @@ class BaselinePlanner:
             return PlanResult(empty_grasps(), {"preprocess": t1 - t0, "total": time.perf_counter() - t0}, info)
         chosen = np.sort(rng.choice(eligible, size=min(cfg.num_contacts, eligible.size), replace=False))
         generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        obstacle = cloud.points[:, 2] > table + cfg.collision.table_margin
+        obstacle = cloud.points[:, 2] > table + cfg.table_margin()
         scores = score_candidates(
             cloud.points[chosen],
             cloud.normals[chosen],

@@ -69,24 +69,32 @@ def benchmark_parser() -> argparse.ArgumentParser:
     p.add_argument("--save-images", action="store_true",
                    help="also draw each attempt into <out>/images/ (off by default; needs --out)")
     p.add_argument("--no-progress", action="store_true")
-    d = p.add_argument_group("detection (model and service planners; defaults: the library's)")
+    d = p.add_argument_group(
+        "detection (model and service planners; the collision options also apply to 'baseline'; "
+        "defaults: the library's)"
+    )
     d.add_argument("--num-centers", type=int, default=None, help="neighbourhood centres k (default 10)")
     d.add_argument("--min-quality", type=float, default=None, help="quality threshold (default 0.5)")
     d.add_argument("--rank-by", choices=["quality", "height"], default=None,
                    help="order of the attempts: best quality first (default) or highest TCP first")
     d.add_argument("--no-collision-check", action="store_true",
-                   help="keep grasps whose hand meets the observed cloud")
+                   help="keep grasps whose hand meets the observed cloud (and the table)")
     d.add_argument("--approach-clearance", type=float, default=None,
-                   help="metres of approach swept by the collision check (default 0.05)")
+                   help="metres of approach swept by the collision check (default 0.05; 0: the grasp pose only)")
     return p
 
 
 def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) -> dict[str, Any]:
-    """Keyword arguments of the model or service planner from the detection options."""
+    """Keyword arguments of the planner from the detection options: every option for the
+    model and service planners; for ``baseline``, the collision check alone (the same
+    :class:`~orbitgrasp.model.collision.CollisionConfig` either way, so that an ablation
+    filters both planners alike)."""
     from dataclasses import replace
 
     from orbitgrasp.model.collision import CollisionConfig
     from orbitgrasp.model.detection import DetectionConfig
+
+    from .baseline import BaselineConfig
 
     changes: dict[str, Any] = {}
     if args.min_quality is not None:
@@ -99,13 +107,16 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
         changes["collision"] = None
     elif args.approach_clearance is not None:
         changes["collision"] = CollisionConfig(approach_clearance=args.approach_clearance)
+    if args.planner.strip().lower() == "baseline":
+        if set(changes) - {"collision"} or args.num_centers is not None:
+            parser.error("of the detection options only --no-collision-check and --approach-clearance "
+                         "apply to 'baseline'")
+        return {"config": replace(BaselineConfig(), **changes)} if changes else {}
     options: dict[str, Any] = {}
     if changes:
         options["config"] = replace(DetectionConfig(), **changes)
     if args.num_centers is not None:
         options["num_centers"] = args.num_centers
-    if options and args.planner.strip().lower() == "baseline":
-        parser.error("the detection options apply to the model and service planners, not 'baseline'")
     return options
 
 

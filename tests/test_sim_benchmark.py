@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from orbitgrasp.model.collision import CollisionConfig
+from orbitgrasp.simulator.baseline import BaselineConfig
 from orbitgrasp.simulator.benchmark import (
     AttemptRecord,
     BenchmarkConfig,
@@ -115,9 +117,36 @@ def test_cli_detection_options_reach_the_model_planner(tmp_path: Path, capsys) -
 
 
 @pytest.mark.parametrize(
+    "argv, clearance",
+    [(["--no-collision-check"], None), (["--approach-clearance", "0"], 0.0), ([], "default")],
+)
+def test_cli_collision_options_reach_the_baseline(argv: list[str], clearance, tmp_path: Path) -> None:
+    """The collision ablation filters the baseline with the same CollisionConfig as the model."""
+    from orbitgrasp.simulator.cli import _planner_options, benchmark_parser
+
+    parser = benchmark_parser()
+    options = _planner_options(parser.parse_args(["--planner", "baseline", *argv]), parser)
+    if clearance == "default":
+        assert options == {}  # the default check: the record of older baseline runs is unchanged
+        return
+    config = options["config"]
+    assert isinstance(config, BaselineConfig)
+    if clearance is None:
+        assert config.collision is None
+    else:
+        assert config.collision == CollisionConfig(approach_clearance=clearance)
+    code = benchmark_main(["--scene", "packed", "--rounds", "1", "--planner", "baseline", "--out", str(tmp_path),
+                           "--no-progress", *argv])
+    assert code == 0
+    recorded = json.loads((tmp_path / "config.json").read_text())["planner_options"]["config"]["collision"]
+    assert recorded is None if clearance is None else recorded["approach_clearance"] == clearance
+
+
+@pytest.mark.parametrize(
     "argv, message",
     [
-        (["--planner", "baseline", "--rank-by", "height"], "not 'baseline'"),
+        (["--planner", "baseline", "--rank-by", "height"], "apply to 'baseline'"),
+        (["--planner", "baseline", "--num-centers", "3"], "apply to 'baseline'"),
         (["--no-collision-check", "--approach-clearance", "0.1"], "needs the collision check"),
         (["--approach-clearance", "-1"], "approach_clearance"),
     ],

@@ -189,11 +189,26 @@ def palm_wall_scene():
 
 
 def baseline_scores(cloud, contact, normal, config):
-    above = cloud[cloud[:, 2] > TABLE + config.collision.table_margin]
+    above = cloud[cloud[:, 2] > TABLE + config.table_margin()]
     return score_candidates(
         contact, normal, above, np.tile([0.0, 0.0, 1.0], (len(above), 1)),
         table_height=TABLE, scene_top=float(cloud[:, 2].max()), config=config,
         generator=torch.Generator().manual_seed(0),
+    )
+
+
+def as_candidates(scores, contact, normal) -> Candidates:
+    """The baseline's poses of one contact as the detector's candidates (all confident)."""
+    return Candidates(
+        scene_index=torch.zeros(1, dtype=torch.int64),
+        contacts=torch.from_numpy(contact).float(),
+        normals=torch.from_numpy(normal).float(),
+        approaches=scores.rotations[..., 2].float(),
+        rotations=scores.rotations.float(),
+        positions=scores.positions.float(),
+        logits=torch.full((1, scores.valid.shape[1]), 5.0),
+        valid=scores.valid.clone(),
+        coefficients=torch.zeros(1, 1),
     )
 
 
@@ -212,22 +227,30 @@ def test_baseline_and_detector_drop_a_grasp_whose_palm_meets_a_wall():
         baseline_scores(walled, contact, normal, small).valid, baseline_scores(points, contact, normal, small).valid
     )
     # The detector's stage, given the same poses as candidates, keeps and drops the same.
-    a = free.valid.shape[1]
-    cand = Candidates(
-        scene_index=torch.zeros(1, dtype=torch.int64),
-        contacts=torch.from_numpy(contact).float(),
-        normals=torch.from_numpy(normal).float(),
-        approaches=free.rotations[..., 2].float(),
-        rotations=free.rotations.float(),
-        positions=free.positions.float(),
-        logits=torch.full((1, a), 5.0),
-        valid=free.valid.clone(),
-        coefficients=torch.zeros(1, 1),
-    )
+    cand = as_candidates(free, contact, normal)
     kept, collided = cloud_collision_filter(cand, points, DetectionConfig(), table_height=TABLE)
     assert torch.equal(kept.valid, free.valid) and collided == 0
     dropped, collided = cloud_collision_filter(cand, walled, DetectionConfig(), table_height=TABLE)
     assert not dropped.valid.any() and collided == int(free.valid.sum())
+
+
+def test_with_the_check_off_both_planners_keep_the_walled_grasps():
+    """``collision=None`` turns the stage off in the baseline as in the detector (the
+    collision ablation), and ``approach_clearance=0`` leaves the palm checked at the grasp."""
+    points, wall, contact, normal = palm_wall_scene()
+    walled = np.concatenate([points, wall])
+    free = baseline_scores(points, contact, normal, BaselineConfig(orbit_samples=36))
+    off = BaselineConfig(orbit_samples=36, collision=None)
+    assert off.table_margin() == CollisionConfig().table_margin
+    unchecked = baseline_scores(walled, contact, normal, off)
+    assert unchecked.collisions == 0 and unchecked.valid.any()
+    # without the check nothing is dropped that the check keeps on the open scene
+    assert (unchecked.valid | ~free.valid).all()
+    pose_only = BaselineConfig(orbit_samples=36, collision=CollisionConfig(approach_clearance=0.0))
+    assert not baseline_scores(walled, contact, normal, pose_only).valid.any()  # the palm is there at the grasp
+    cand = as_candidates(unchecked, contact, normal)
+    kept, collided = cloud_collision_filter(cand, walled, DetectionConfig(collision=None), table_height=TABLE)
+    assert torch.equal(kept.valid, unchecked.valid) and collided == 0
 
 
 def test_baseline_plans_no_grasp_whose_palm_meets_the_wall():
