@@ -77,6 +77,9 @@ def benchmark_parser() -> argparse.ArgumentParser:
     d.add_argument("--min-quality", type=float, default=None, help="quality threshold (default 0.5)")
     d.add_argument("--rank-by", choices=["quality", "height"], default=None,
                    help="order of the attempts: best quality first (default) or highest TCP first")
+    d.add_argument("--precision", choices=["fp32", "bf16", "auto"], default=None,
+                   help="the in-process model's per-edge matmuls: fp32 (default; the same grasps on every "
+                   "machine), bf16, or auto (bf16 only where the CPU has AMX or AVX512-BF16)")
     d.add_argument("--no-collision-check", action="store_true",
                    help="keep grasps whose hand meets the observed cloud (and the table)")
     d.add_argument("--approach-clearance", type=float, default=None,
@@ -107,8 +110,9 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
         changes["collision"] = None
     elif args.approach_clearance is not None:
         changes["collision"] = CollisionConfig(approach_clearance=args.approach_clearance)
-    if args.planner.strip().lower() == "baseline":
-        if set(changes) - {"collision"} or args.num_centers is not None:
+    planner = args.planner.strip().lower()
+    if planner == "baseline":
+        if set(changes) - {"collision"} or args.num_centers is not None or args.precision is not None:
             parser.error("of the detection options only --no-collision-check and --approach-clearance "
                          "apply to 'baseline'")
         return {"config": replace(BaselineConfig(), **changes)} if changes else {}
@@ -117,6 +121,10 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
         options["config"] = replace(DetectionConfig(), **changes)
     if args.num_centers is not None:
         options["num_centers"] = args.num_centers
+    if args.precision is not None:
+        if planner.startswith(("http://", "https://")):
+            parser.error("--precision is the in-process model's; a service runs its own (ORBITGRASP_PRECISION)")
+        options["precision"] = args.precision
     return options
 
 

@@ -156,6 +156,9 @@ class ModelPlanner:
         workspace: crop applied by the detector's preprocessing (default: the benchmark
             workspace, :meth:`PreprocessConfig.benchmark`); ``None`` keeps the detector's
             preprocessing as it is.
+        precision: the loaded network's per-edge matmuls, as
+            :func:`~orbitgrasp.model.default.load_detector`'s (default ``fp32``: the same
+            grasps on every machine; ``auto``: bf16 where the CPU has bf16 matmuls).
 
     The detector's network is shared, not copied; only its preprocessing settings are
     replaced by the benchmark's crop.
@@ -171,16 +174,17 @@ class ModelPlanner:
         weights: str | Path | None = None,
         model: str = "default",
         workspace: Workspace | None = BENCHMARK_WORKSPACE,
+        precision: str = "fp32",
     ) -> None:
         self.card: dict[str, Any] | None = None
         if detector is None:
             from orbitgrasp.model.default import load_detector
 
             detector, self.card = load_detector(
-                None if weights is None else Path(weights), model=model, device=device
+                None if weights is None else Path(weights), model=model, device=device, precision=precision
             )
-        elif weights is not None or model != "default":
-            raise ValueError("pass either a detector or weights (or a bundled model), not both")
+        elif weights is not None or model != "default" or precision != "fp32":
+            raise ValueError("pass either a detector or weights (or a bundled model, a precision), not both")
         if workspace is not None:
             detector = Detector(
                 detector.network,
@@ -206,7 +210,7 @@ class ModelPlanner:
         config = replace(self.config, table_height=float(table_height))
         info: dict[str, Any] = {"planner": self.name}
         if self.card is not None:
-            info["model"] = {k: self.card.get(k) for k in ("name", "version", "trained")}
+            info["model"] = {k: self.card.get(k) for k in ("name", "version", "trained", "edge_precision")}
         try:
             detection = self.detector.detect(
                 points, camera_position=camera_position, config=config, num_centers=self.num_centers

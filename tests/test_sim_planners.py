@@ -360,6 +360,19 @@ def test_model_planner_uses_the_benchmark_crop():
     assert planner.detector.preprocess_config == PreprocessConfig.benchmark()
 
 
+def edge_dtypes(planner: ModelPlanner) -> set:
+    return {m.edge_dtype for m in planner.detector.network.modules() if hasattr(m, "edge_dtype")}
+
+
+def test_model_planner_precision_is_the_loaded_networks():
+    """fp32 by default (the same grasps on every machine); bf16 edges when asked."""
+    assert edge_dtypes(ModelPlanner()) == {None} and ModelPlanner().card["edge_precision"] == "fp32"
+    bf16 = ModelPlanner(precision="bf16")
+    assert edge_dtypes(bf16) == {torch.bfloat16} and bf16.card["edge_precision"] == "bf16"
+    with pytest.raises(ValueError, match="not both"):
+        ModelPlanner(bf16.detector, precision="bf16")
+
+
 def test_http_planner_refuses_options_the_service_lacks():
     with pytest.raises(ValueError, match="nms_translation"):
         HttpPlanner("http://127.0.0.1:9", config=DetectionConfig(nms_translation=0.02))
