@@ -49,7 +49,13 @@ from .orbit import (
     upward_approach_mask,
 )
 from .so3 import matrix_to_quaternion
-from .table import TableEstimate, TableFitConfig, resolve_table
+from .table import (
+    TableEstimate,
+    TableFitConfig,
+    TableNormals,
+    level_normals_near_table,
+    resolve_table,
+)
 from .target import Target, target_center, target_mask
 
 __all__ = [
@@ -110,6 +116,10 @@ class DetectionConfig:
             ``nms_translation = 0`` disables NMS.
         rank_by: ``"quality"`` (best first) or ``"height"`` (the reference benchmark
             policy: highest TCP first among the grasps that passed ``min_quality``).
+        table_normals: where the table is known, level the normals of the points in this
+            band above it (:func:`orbitgrasp.model.table.level_normals_near_table`) before
+            the neighbourhoods are built; ``None`` (default): normals as estimated. For a
+            model trained on data generated with the same step (``datagen --table-normals``).
     """
 
     orbit_samples: int = 36
@@ -125,6 +135,7 @@ class DetectionConfig:
     table_filter: bool = True
     table_fit: TableFitConfig | None = None
     collision: CollisionConfig | None = field(default_factory=CollisionConfig)
+    table_normals: TableNormals | None = None
 
     def __post_init__(self) -> None:
         if self.orbit_samples < 1:
@@ -605,6 +616,11 @@ class Detector:
         pre = self.preprocess_config if workspace is None else replace(self.preprocess_config, workspace=workspace)
         cloud = preprocess(points, normals=normals, camera_position=camera_position, config=pre)
         table = resolve_table(cloud.points, cloud.normals, given=config.table_height, fit=config.table_fit)
+        if config.table_normals is not None and table.known and cloud.horizontal_z is not None:
+            normals = level_normals_near_table(
+                cloud.points, cloud.normals, cloud.horizontal_z, table.height, config.table_normals
+            )
+            cloud = replace(cloud, normals=normals)
         hood_config = self.neighbourhood_config
         if num_centers is not None:
             hood_config = replace(hood_config, num_centers=num_centers)

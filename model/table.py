@@ -9,6 +9,10 @@ boxes of a grasp are kept above it (:func:`orbitgrasp.model.orbit.table_backoff`
 is close to vertical, it takes the horizontal band of width ``2 * band`` holding the
 most of them (the lowest such band on a tie), checks the least-squares plane through
 the band's points for tilt, and reports the median height of the band.
+
+:func:`level_normals_near_table` (:class:`TableNormals`, off by default) corrects the
+normals of the points just above a known table, whose PCA neighbourhoods take in table
+points and tilt them towards vertical.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ import numpy as np
 
 from .errors import InvalidInputError
 
-__all__ = ["TableEstimate", "TableFitConfig", "fit_table", "resolve_table"]
+__all__ = ["TableEstimate", "TableFitConfig", "TableNormals", "fit_table", "level_normals_near_table", "resolve_table"]
 
 TableSource = Literal["given", "fit", "lowest"]
 
@@ -59,6 +63,62 @@ class TableFitConfig:
             raise InvalidInputError(
                 f"min_fraction must lie in [0, 1], got {self.min_fraction}", field="min_fraction"
             )
+
+
+@dataclass(frozen=True)
+class TableNormals:
+    """The band above the table where :func:`level_normals_near_table` corrects normals.
+
+    Attributes:
+        low, high: the band, metres above the table: points with
+            ``low < z - table < high`` (by default 1 mm to 15 mm, the OrbitGrasp
+            reference code's band).
+    """
+
+    low: float = 0.001
+    high: float = 0.015
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.low) and math.isfinite(self.high) and 0.0 <= self.low < self.high):
+            raise InvalidInputError(
+                f"the near-table band needs 0 <= low < high, got low={self.low}, high={self.high}",
+                field="table_normals",
+            )
+
+
+def level_normals_near_table(
+    points: np.ndarray,
+    normals: np.ndarray,
+    horizontal_z: np.ndarray,
+    table_height: float,
+    config: TableNormals = TableNormals(),
+) -> np.ndarray:
+    """Normals with the tilt of the near-table points taken from their most horizontal one.
+
+    A point just above the table (``config.low < z - table_height < config.high``), such
+    as the side of a flat object, gets a PCA normal that leans towards vertical: its
+    4 cm neighbourhood holds table points. For each such voxel the z component is
+    replaced by that of the most horizontal normal estimated inside the voxel before
+    averaging (``horizontal_z``, :attr:`orbitgrasp.model.cloud.Cloud.horizontal_z`), and
+    the horizontal part is rescaled so that the normal stays a unit vector pointing the
+    same way in x, y. A normal with no horizontal part (``|n_xy| < 1e-6``) is kept.
+
+    Args:
+        points: ``(M, 3)`` z-up points, metres; normals: ``(M, 3)`` unit.
+        horizontal_z: ``(M,)`` per point, the z of its voxel's most horizontal normal.
+        table_height: z of a known table, metres.
+
+    Returns:
+        ``(M, 3)`` float32 unit normals (a new array; the input is left as it is).
+    """
+    n = np.array(normals, dtype=np.float64)
+    height = np.asarray(points, dtype=np.float64)[:, 2] - float(table_height)
+    xy = np.linalg.norm(n[:, :2], axis=1)
+    rows = np.flatnonzero((height > config.low) & (height < config.high) & (xy >= 1e-6))
+    z = np.clip(np.asarray(horizontal_z, dtype=np.float64)[rows], -1.0, 1.0)
+    n[rows, :2] *= (np.sqrt(1.0 - z * z) / xy[rows])[:, None]
+    n[rows, 2] = z
+    return n.astype(np.float32)
 
 
 @dataclass(frozen=True)

@@ -80,6 +80,8 @@ def benchmark_parser() -> argparse.ArgumentParser:
     d.add_argument("--precision", choices=["fp32", "bf16", "auto"], default=None,
                    help="the in-process model's per-edge matmuls: fp32 (default; the same grasps on every "
                    "machine), bf16, or auto (bf16 only where the CPU has AMX or AVX512-BF16)")
+    d.add_argument("--table-normals", action="store_true",
+                   help="level the normals 1-15 mm above the table (for a model trained on such data)")
     d.add_argument("--no-collision-check", action="store_true",
                    help="keep grasps whose hand meets the observed cloud (and the table)")
     d.add_argument("--approach-clearance", type=float, default=None,
@@ -96,6 +98,7 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
 
     from orbitgrasp.model.collision import CollisionConfig
     from orbitgrasp.model.detection import DetectionConfig
+    from orbitgrasp.model.table import TableNormals
 
     from .baseline import BaselineConfig
 
@@ -104,6 +107,8 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
         changes["min_quality"] = args.min_quality
     if args.rank_by is not None:
         changes["rank_by"] = args.rank_by
+    if args.table_normals:
+        changes["table_normals"] = TableNormals()
     if args.no_collision_check:
         if args.approach_clearance is not None:
             parser.error("--approach-clearance needs the collision check")
@@ -199,6 +204,9 @@ def datagen_parser() -> argparse.ArgumentParser:
     p.add_argument("--contact-sampling", choices=list(CONTACT_SAMPLINGS), default="fps",
                    help="how each object's contacts are drawn: farthest-point sampling (default) or weighted by "
                    "1 - |n_z| + 0.03, favouring side faces (the OrbitGrasp paper's code)")
+    p.add_argument("--table-normals", action="store_true",
+                   help="level the normals of points 1-15 mm above the table before labelling (the OrbitGrasp "
+                   "paper's code); a model trained on it is run with the detector's table_normals")
     p.add_argument("--gripper", choices=sorted(GRIPPERS), default="panda",
                    help="the simulated hand and the geometry the labels are for (default panda)")
     p.add_argument("--workers", type=int, default=None, help="local processes (default: all cores)")
@@ -230,6 +238,7 @@ def datagen_main(argv: Sequence[str] | None = None) -> int:
         points_per_object=args.points_per_object,
         orientations=args.orientations,
         contact_sampling=args.contact_sampling,
+        table_normals=args.table_normals,
         gripper=args.gripper,
     )
     # SIGTERM (kill, a scheduler's stop) unwinds like Ctrl-C: the workers are stopped and

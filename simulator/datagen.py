@@ -44,17 +44,19 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from orbitgrasp.model.cloud import PreprocessConfig, farthest_point_sampling, preprocess
+from orbitgrasp.model.cloud import farthest_point_sampling
 from orbitgrasp.model.data import REASONS, GraspRecords, Shard, read_shard, shard_name, write_shard
 from orbitgrasp.model.errors import OrbitGraspError
 from orbitgrasp.model.grasp import GRIPPERS, GripperSpec, gripper_preset
 from orbitgrasp.model.orbit import hand_rotations, orbit_directions, table_backoff, tcp_positions
+from orbitgrasp.model.table import TableNormals
 
 from .bullet import World, pose
 from .camera import Camera, multi_view, observe, random_view
 from .execution import GraspOutcome, execute_grasp
 from .hand import Hand, resolve_hand_urdf
 from .objects import resolve
+from .prepare import scene_cloud
 from .scene import TABLE_HEIGHT, Scene
 
 __all__ = [
@@ -105,6 +107,10 @@ class DatagenConfig:
     # "normal_weighted" (without replacement, weighted by 1 - |n_z| + 0.03, favouring side
     # faces, as the OrbitGrasp paper's code does)
     contact_sampling: str = "fps"
+    # level the normals of points 1-15 mm above the table (orbitgrasp.model.table.
+    # level_normals_near_table), as the OrbitGrasp paper's code does; the detector must
+    # then run with DetectionConfig(table_normals=TableNormals())
+    table_normals: bool = False
 
     def __post_init__(self) -> None:
         if self.contact_sampling not in CONTACT_SAMPLINGS:
@@ -245,12 +251,10 @@ def label_scene(
         "renderer": "egl" if world.egl else "tiny",
         "std_ratio": config.std_ratio,
     }
+    if config.table_normals:
+        entry["table_normals"] = asdict(TableNormals())
     try:
-        cloud = preprocess(
-            obs.points,
-            camera_position=obs.point_camera_positions,
-            config=PreprocessConfig.benchmark(std_ratio=config.std_ratio),
-        )
+        cloud = scene_cloud(obs.points, obs.point_camera_positions, entry)
     except OrbitGraspError as exc:
         log.warning("scene %d skipped: preprocessing failed: %s", scene_id, exc)
         entry["skipped"] = {"reason": "preprocess", "detail": f"{type(exc).__name__}: {exc}"}
@@ -522,8 +526,8 @@ def run_datagen(
     out.mkdir(parents=True, exist_ok=True)
     previous = recorded_config(out)
     if previous is not None:
-        # jobs recorded before these settings were Panda jobs with FPS contacts
-        previous = {"gripper": "panda", "contact_sampling": "fps", **previous}
+        # jobs recorded before these settings were Panda jobs with FPS contacts, normals as estimated
+        previous = {"gripper": "panda", "contact_sampling": "fps", "table_normals": False, **previous}
     if previous is None:
         _write_json(out / "config.json", config.to_dict())
     elif previous != config.to_dict():

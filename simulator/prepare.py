@@ -21,11 +21,12 @@ from scipy.spatial import cKDTree
 from orbitgrasp.model.cloud import Cloud, PreprocessConfig, preprocess
 from orbitgrasp.model.data import GraspRecords, read_shard
 from orbitgrasp.model.data.bundle import TrainingBundle
+from orbitgrasp.model.table import TableNormals, level_normals_near_table
 
 from .bullet import World
 from .camera import Camera, Intrinsics, observe
 from .hand import Hand
-from .scene import Scene, SceneSpec
+from .scene import TABLE_HEIGHT, Scene, SceneSpec
 
 __all__ = ["camera_from_dict", "prepare_bundle", "rebuild_cloud"]
 
@@ -76,11 +77,25 @@ def rebuild_cloud(
     Hand(world)  # at home, as when the scene was observed
     cameras = [camera_from_dict(c) for c in entry["cameras"]]
     obs = observe(world, cameras, noise_std=entry["noise_std"], rng=np.random.default_rng(entry["noise_seed"]))
-    return preprocess(
-        obs.points,
-        camera_position=obs.point_camera_positions,
-        config=PreprocessConfig.benchmark(std_ratio=entry["std_ratio"]),
-    )
+    return scene_cloud(obs.points, obs.point_camera_positions, entry)
+
+
+def scene_cloud(points: np.ndarray, camera_positions: np.ndarray, entry: dict[str, Any]) -> Cloud:
+    """The training cloud of a scene's observation (``(N, 3)`` world points, each point's
+    camera ``(N, 3)``) under the settings its entry records: the benchmark crop and
+    reference preprocessing with the entry's ``std_ratio`` and, where the entry has
+    ``table_normals`` (``{"low": .., "high": ..}``), the near-table normals levelled at the
+    scene's table (:func:`orbitgrasp.model.table.level_normals_near_table`). Data
+    generation and the rebuild for training both call it, so their clouds are the same.
+    """
+    cloud = preprocess(points, camera_position=camera_positions,
+                       config=PreprocessConfig.benchmark(std_ratio=entry["std_ratio"]))
+    band = entry.get("table_normals")
+    if band is None:
+        return cloud
+    normals = level_normals_near_table(cloud.points, cloud.normals, cloud.horizontal_z, TABLE_HEIGHT,
+                                       TableNormals(**band))
+    return Cloud(points=cloud.points, normals=normals, stats=cloud.stats, horizontal_z=cloud.horizontal_z)
 
 
 def _job_config(folder: Path) -> dict[str, Any]:

@@ -224,6 +224,9 @@ def test_voxel_centroids_match_brute_force():
         s = unit[idx].sum(0)
         np.testing.assert_allclose(grid.normals[j], s / np.linalg.norm(s), atol=1e-5)
         assert grid.counts[j] == len(idx)
+        z = unit[idx, 2]
+        assert abs(grid.horizontal_z[j]) == pytest.approx(np.abs(z).min(), abs=1e-6)
+        assert grid.horizontal_z[j] == pytest.approx(z[np.argmin(np.abs(z))], abs=1e-6)
 
 
 def test_voxel_independent_of_input_order():
@@ -237,7 +240,9 @@ def test_voxel_independent_of_input_order():
     np.testing.assert_array_equal(a.points, b.points)  # bitwise
     np.testing.assert_array_equal(a.normals, b.normals)
     np.testing.assert_array_equal(a.counts, b.counts)
-    assert voxel_downsample(pts, 0.0055).normals is None
+    np.testing.assert_array_equal(a.horizontal_z, b.horizontal_z)
+    without = voxel_downsample(pts, 0.0055)
+    assert without.normals is None and without.horizontal_z is None
 
 
 def test_voxel_cancelling_normals_are_defined():

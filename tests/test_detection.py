@@ -181,3 +181,50 @@ def test_detection_reports_object_width_and_the_funnel(detector):
     assert len(strict.grasps) == 0 and strict.funnel.empty_stage() == "quality"
     steep = DetectionConfig(table_height=0.05, min_angle_to_up_deg=180.0)
     assert detector.detect(points, normals=normals, config=steep, num_centers=4).funnel.empty_stage() == "approach"
+
+
+def test_near_table_normals_take_the_tilt_of_their_most_horizontal_one():
+    from orbitgrasp.model.errors import InvalidInputError
+    from orbitgrasp.model.table import TableNormals, level_normals_near_table
+
+    table = 0.05
+    points = np.array([[0, 0, table + 0.005], [0, 0, table + 0.030], [0, 0, table + 0.0005], [0, 0, table + 0.010]])
+    normals = np.array([[0.6, 0.0, 0.8], [0.6, 0.0, 0.8], [0.6, 0.0, 0.8], [0.0, 0.0, 1.0]])
+    horizontal = np.array([0.1, 0.1, 0.1, 0.1])
+    out = level_normals_near_table(points, normals, horizontal, table)
+    # in the band: z from the most horizontal normal, x, y rescaled along their own direction
+    np.testing.assert_allclose(out[0], [np.sqrt(1 - 0.01), 0.0, 0.1], atol=1e-6)
+    # above or below the band, and a normal with no horizontal part: unchanged
+    np.testing.assert_array_equal(out[1:], normals[1:].astype(np.float32))
+    np.testing.assert_allclose(np.linalg.norm(out, axis=1), 1.0, atol=1e-6)
+    assert normals[0, 2] == 0.8  # the input is left alone
+    wide = level_normals_near_table(points, normals, horizontal, table, TableNormals(low=0.0, high=0.04))
+    assert wide[1, 2] == pytest.approx(0.1) and wide[2, 2] == pytest.approx(0.1)
+    with pytest.raises(InvalidInputError, match="low < high"):
+        TableNormals(low=0.02, high=0.01)
+
+
+def test_table_normals_change_only_the_band_above_a_known_table(detector, scene):
+    from orbitgrasp.model.table import TableNormals
+
+    config = DetectionConfig(table_height=scene.table_height, min_quality=0.0)
+    plain = detector.prepare(scene.points, camera_position=scene.camera_position, config=config, num_centers=5)
+    levelled = detector.prepare(
+        scene.points, camera_position=scene.camera_position, config=DetectionConfig(
+            table_height=scene.table_height, min_quality=0.0, table_normals=TableNormals()), num_centers=5)
+    cloud, other = plain.cloud, levelled.cloud
+    np.testing.assert_array_equal(cloud.points, other.points)
+    height = cloud.points[:, 2] - scene.table_height
+    band = (height > 0.001) & (height < 0.015)
+    changed = (cloud.normals != other.normals).any(axis=1)
+    assert changed.any() and not (changed & ~band).any()
+    # a levelled normal has its voxel's most horizontal z, and its own horizontal direction
+    np.testing.assert_allclose(other.normals[changed, 2], cloud.horizontal_z[changed], atol=1e-6)
+    xy, xy_other = cloud.normals[changed, :2], other.normals[changed, :2]
+    cosine = (xy * xy_other).sum(1) / np.linalg.norm(xy, axis=1) / np.linalg.norm(xy_other, axis=1)
+    np.testing.assert_allclose(cosine, 1.0, atol=1e-5)
+    # without a known table (the lowest point stands in) nothing is levelled
+    unknown = detector.prepare(scene.points, camera_position=scene.camera_position, config=DetectionConfig(
+        table_normals=TableNormals()), num_centers=5)
+    assert unknown.table.source == "lowest"
+    np.testing.assert_array_equal(unknown.cloud.normals, cloud.normals)

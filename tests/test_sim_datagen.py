@@ -274,8 +274,10 @@ def test_default_sharding_is_one_scene_and_an_older_job_keeps_its_own(tmp_path: 
     assert datagen_main(argv) == 0
     want = json.loads((committed / "manifest.json").read_text())
     got = json.loads((old / "manifest.json").read_text())
-    # (recorded before the gripper and contact-sampling settings: a Panda job with FPS contacts)
-    assert got["config"] == {**want["config"], "gripper": "panda", "contact_sampling": "fps"} and got["shards"]["files"] == want["shards"]["files"]
+    # (recorded before the gripper, contact-sampling and table-normals settings: a Panda job
+    # with FPS contacts and the normals as estimated)
+    older = {"gripper": "panda", "contact_sampling": "fps", "table_normals": False}
+    assert got["config"] == {**want["config"], **older} and got["shards"]["files"] == want["shards"]["files"]
     assert (got["shards"]["done"], got["shards"]["total"], got["shards"]["failed"]) == (6, 10, 0)
     w, g = want["settings"]["pile/single"], got["settings"]["pile/single"]
     for key in ("scenes", "labels", "positives", "executed_trials", "reasons"):
@@ -403,6 +405,34 @@ def test_labels_for_the_robotiq_2f85_are_decoded_for_its_hand(tmp_path: Path) ->
     assert config.to_dict()["gripper"] == "robotiq_2f85"
 
 
+def test_levelled_table_normals_are_labelled_and_rebuilt_alike(tmp_path: Path) -> None:
+    """``table_normals``: the scene entry records the band, the labels' normals are the
+    levelled ones, and the rebuild for training gives the same cloud and normals."""
+    from orbitgrasp.model.data.bundle import TrainingBundle
+    from orbitgrasp.simulator.prepare import prepare_bundle, scene_cloud
+
+    config = replace(SMALL, scenes=1, points_per_object=8, table_normals=True)
+    run_datagen(config, tmp_path / "data", workers=1, progress=False)
+    shard = read_shard(tmp_path / "data" / shard_name(0))
+    (entry,) = shard.scenes
+    assert entry["table_normals"] == {"low": 0.001, "high": 0.015}
+    prepare_bundle([tmp_path / "data"], tmp_path / "bundle.npz", progress=False)
+    back = TrainingBundle.load(tmp_path / "bundle.npz")
+    points, normals = back.cloud(0)
+    rows = back.grasp_row[back.grasp_scene == 0]
+    np.testing.assert_allclose(points[rows], shard.records.point, atol=1e-6)
+    np.testing.assert_allclose(normals[rows], shard.records.normal, atol=1e-6)
+    # the same observation without the step: only normals 1-15 mm above the table differ
+    rng = np.random.default_rng(0)
+    obs = rng.random((4000, 3)) * [0.3, 0.3, 0.02] + [0.0, 0.0, 0.05]
+    cams = np.tile([0.15, -0.4, 0.6], (len(obs), 1))
+    plain = scene_cloud(obs, cams, {"std_ratio": 3.0})
+    level = scene_cloud(obs, cams, {"std_ratio": 3.0, "table_normals": {"low": 0.001, "high": 0.015}})
+    height = plain.points[:, 2] - 0.05
+    changed = (plain.normals != level.normals).any(axis=1)
+    assert changed.any() and (height[changed] > 0.001).all() and (height[changed] < 0.015).all()
+
+
 def test_normal_weighted_contacts_favour_side_faces() -> None:
     """On a cube seen from above (one top face, four sides), FPS spreads contacts over the
     points; the weighted sampler (1 - |n_z| + 0.03) takes the sides about 33 times as often
@@ -429,7 +459,7 @@ def test_normal_weighted_contacts_favour_side_faces() -> None:
 
 def test_a_job_recorded_before_the_gripper_setting_resumes_as_a_panda_job(tmp_path: Path) -> None:
     config = DatagenConfig(scene="packed", scenes=1, seed=4)
-    old = {k: v for k, v in config.to_dict().items() if k not in ("gripper", "contact_sampling")}
+    old = {k: v for k, v in config.to_dict().items() if k not in ("gripper", "contact_sampling", "table_normals")}
     (tmp_path / "config.json").write_text(json.dumps(old))
     manifest = run_datagen(config, tmp_path, workers=1, progress=False)
     assert manifest["gripper"]["name"] == "panda"

@@ -16,6 +16,7 @@ from orbitgrasp.model.detection import Candidates, DetectionConfig, cloud_collis
 from orbitgrasp.model.grasp import PANDA, ROBOTIQ_2F85
 from orbitgrasp.model.orbit import table_backoff
 from orbitgrasp.model.synthetic import synthetic_depth_scene
+from orbitgrasp.model.table import TableNormals
 from orbitgrasp.simulator.baseline import BaselineConfig, BaselinePlanner, score_candidates
 from orbitgrasp.simulator.planners import (
     GraspPlanner,
@@ -376,6 +377,8 @@ def test_model_planner_precision_is_the_loaded_networks():
 def test_http_planner_refuses_options_the_service_lacks():
     with pytest.raises(ValueError, match="nms_translation"):
         HttpPlanner("http://127.0.0.1:9", config=DetectionConfig(nms_translation=0.02))
+    with pytest.raises(ValueError, match="table_normals"):
+        HttpPlanner("http://127.0.0.1:9", config=DetectionConfig(table_normals=TableNormals()))
     with pytest.raises(ValueError):
         HttpPlanner("http://127.0.0.1:9", num_centers=100)
     with pytest.raises(ValueError, match="collision thresholds other than approach_clearance"):

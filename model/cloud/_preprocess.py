@@ -167,11 +167,14 @@ class Cloud:
         points: ``(M, 3)`` float32, metres.
         normals: ``(M, 3)`` float32 unit vectors (oriented towards the camera, or +z).
         stats: what each stage kept.
+        horizontal_z: ``(M,)`` float32, per voxel the z of its most horizontal normal before
+            averaging (:attr:`VoxelGrid.horizontal_z`); ``None`` without the voxel stage.
     """
 
     points: np.ndarray
     normals: np.ndarray
     stats: PreprocessStats
+    horizontal_z: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
@@ -190,6 +193,9 @@ class VoxelGrid(NamedTuple):
     points: np.ndarray  #: (M, 3) float32 centroids
     normals: np.ndarray | None  #: (M, 3) float32 unit, or None when none were given
     counts: np.ndarray  #: (M,) int64 input points per voxel
+    #: (M,) float32: per voxel, the z of its most horizontal input normal (smallest
+    #: ``|n_z|``, unit length; the first in the canonical order on a tie), or None
+    horizontal_z: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------- helpers
@@ -501,7 +507,8 @@ def voxel_downsample(points: Any, voxel_size: float, normals: Any = None) -> Vox
 
     Normals, when given, are summed per voxel and renormalised; where they cancel
     (sum shorter than 1e-6 per point) the normal of the voxel's first point in the
-    canonical order is used.
+    canonical order is used. Each voxel also keeps the z of its most horizontal input
+    normal (``horizontal_z``, for :func:`orbitgrasp.model.table.level_normals_near_table`).
 
     Args:
         points: ``(N, 3)`` world points, metres.
@@ -509,7 +516,8 @@ def voxel_downsample(points: Any, voxel_size: float, normals: Any = None) -> Vox
         normals: optional ``(N, 3)`` normals (need not be unit; validated).
 
     Returns:
-        :class:`VoxelGrid` ``(points (M, 3) float32, normals (M, 3) float32 | None, counts (M,))``.
+        :class:`VoxelGrid` ``(points (M, 3) float32, normals (M, 3) float32 | None, counts (M,),
+        horizontal_z (M,) float32 | None)``.
     """
     pts = validate_points(points)
     _positive(voxel_size, "voxel_size")
@@ -539,7 +547,7 @@ def voxel_downsample(points: Any, voxel_size: float, normals: Any = None) -> Vox
     counts = np.diff(np.append(starts, len(c)))
     sums = np.add.reduceat(p64[order], starts, axis=0)
     centroids = (sums / counts[:, None]).astype(np.float32)
-    out_n = None
+    out_n = horizontal_z = None
     if nrm is not None:
         n64 = nrm[order].astype(np.float64)
         s = np.add.reduceat(n64, starts, axis=0)
@@ -548,7 +556,17 @@ def voxel_downsample(points: Any, voxel_size: float, normals: Any = None) -> Vox
         s[cancel] = n64[starts[cancel]]
         length[cancel] = np.linalg.norm(s[cancel], axis=1)
         out_n = (s / length[:, None]).astype(np.float32)
-    return VoxelGrid(centroids, out_n, counts.astype(np.int64))
+        horizontal_z = _most_horizontal_z(n64, starts)
+    return VoxelGrid(centroids, out_n, counts.astype(np.int64), horizontal_z)
+
+
+def _most_horizontal_z(normals: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Per segment (``normals`` ``(N, 3)`` in segments beginning at ``starts``), the z of the
+    unit normal with the smallest ``|z|``, the first such one on a tie: ``(M,)`` float32."""
+    z = normals[:, 2] / np.linalg.norm(normals, axis=1)
+    segment = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, len(z))))
+    first = np.lexsort([np.arange(len(z)), np.abs(z), segment])[starts]  # starts stay segment starts
+    return z[first].astype(np.float32)
 
 
 # --------------------------------------------------------------------------- pipeline
@@ -638,9 +656,10 @@ def preprocess(
     if est is not None:
         result = _normals(knn, float(est.radius), est.max_neighbors, cam)
         nrm, fallbacks = result.normals, int(result.fallback.sum())
+    horizontal_z = None
     if config.voxel_size is not None:
         grid = voxel_downsample(pts, config.voxel_size, nrm)
-        pts, nrm = grid.points, grid.normals
+        pts, nrm, horizontal_z = grid.points, grid.normals, grid.horizontal_z
     assert nrm is not None
     stats = PreprocessStats(
         input=n_input,
@@ -651,4 +670,5 @@ def preprocess(
         normals_estimated=estimated,
         normal_fallbacks=fallbacks,
     )
-    return Cloud(points=np.ascontiguousarray(pts), normals=np.ascontiguousarray(nrm), stats=stats)
+    return Cloud(points=np.ascontiguousarray(pts), normals=np.ascontiguousarray(nrm), stats=stats,
+                 horizontal_z=horizontal_z)
