@@ -73,10 +73,13 @@ class TableNormals:
         low, high: the band, metres above the table: points with
             ``low < z - table < high`` (by default 1 mm to 15 mm, the OrbitGrasp
             reference code's band).
+        nudge: a taken z with ``nudge < |z| < 2 nudge`` moves ``nudge`` towards 0 (the
+            reference code's 0.1); 0 leaves it as it is.
     """
 
     low: float = 0.001
     high: float = 0.015
+    nudge: float = 0.1
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.low) and math.isfinite(self.high) and 0.0 <= self.low < self.high):
@@ -84,6 +87,8 @@ class TableNormals:
                 f"the near-table band needs 0 <= low < high, got low={self.low}, high={self.high}",
                 field="table_normals",
             )
+        if not 0.0 <= self.nudge <= 0.5:
+            raise InvalidInputError(f"nudge must lie in [0, 0.5], got {self.nudge}", field="table_normals")
 
 
 def level_normals_near_table(
@@ -99,9 +104,11 @@ def level_normals_near_table(
     as the side of a flat object, gets a PCA normal that leans towards vertical: its
     4 cm neighbourhood holds table points. For each such voxel the z component is
     replaced by that of the most horizontal normal estimated inside the voxel before
-    averaging (``horizontal_z``, :attr:`orbitgrasp.model.cloud.Cloud.horizontal_z`), and
-    the horizontal part is rescaled so that the normal stays a unit vector pointing the
-    same way in x, y. A normal with no horizontal part (``|n_xy| < 1e-6``) is kept.
+    averaging (``horizontal_z``, :attr:`orbitgrasp.model.cloud.Cloud.horizontal_z`),
+    nudged towards 0 by ``config.nudge`` where ``nudge < |z| < 2 nudge``, and the
+    horizontal part is rescaled so that the normal stays a unit vector pointing the same
+    way in x, y. A normal with no horizontal part (``|n_xy| < 1e-6``) is kept. (The
+    OrbitGrasp reference code applies this step when it generates training data.)
 
     Args:
         points: ``(M, 3)`` z-up points, metres; normals: ``(M, 3)`` unit.
@@ -116,6 +123,8 @@ def level_normals_near_table(
     xy = np.linalg.norm(n[:, :2], axis=1)
     rows = np.flatnonzero((height > config.low) & (height < config.high) & (xy >= 1e-6))
     z = np.clip(np.asarray(horizontal_z, dtype=np.float64)[rows], -1.0, 1.0)
+    nudged = (np.abs(z) > config.nudge) & (np.abs(z) < 2.0 * config.nudge)
+    z[nudged] -= np.sign(z[nudged]) * config.nudge
     n[rows, :2] *= (np.sqrt(1.0 - z * z) / xy[rows])[:, None]
     n[rows, 2] = z
     return n.astype(np.float32)

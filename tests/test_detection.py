@@ -200,6 +200,11 @@ def test_near_table_normals_take_the_tilt_of_their_most_horizontal_one():
     assert normals[0, 2] == 0.8  # the input is left alone
     wide = level_normals_near_table(points, normals, horizontal, table, TableNormals(low=0.0, high=0.04))
     assert wide[1, 2] == pytest.approx(0.1) and wide[2, 2] == pytest.approx(0.1)
+    # a taken |z| between nudge and twice it moves nudge towards 0 (the reference code's step)
+    tilted = level_normals_near_table(points[:1], normals[:1], np.array([-0.15]), table)
+    assert tilted[0, 2] == pytest.approx(-0.05) and np.linalg.norm(tilted[0]) == pytest.approx(1.0)
+    kept = level_normals_near_table(points[:1], normals[:1], np.array([-0.15]), table, TableNormals(nudge=0.0))
+    assert kept[0, 2] == pytest.approx(-0.15)
     with pytest.raises(InvalidInputError, match="low < high"):
         TableNormals(low=0.02, high=0.01)
 
@@ -218,8 +223,10 @@ def test_table_normals_change_only_the_band_above_a_known_table(detector, scene)
     band = (height > 0.001) & (height < 0.015)
     changed = (cloud.normals != other.normals).any(axis=1)
     assert changed.any() and not (changed & ~band).any()
-    # a levelled normal has its voxel's most horizontal z, and its own horizontal direction
-    np.testing.assert_allclose(other.normals[changed, 2], cloud.horizontal_z[changed], atol=1e-6)
+    # a levelled normal has its voxel's most horizontal z (nudged), and its own horizontal direction
+    z = cloud.horizontal_z[changed].astype(np.float64)
+    z = np.where((np.abs(z) > 0.1) & (np.abs(z) < 0.2), z - np.sign(z) * 0.1, z)
+    np.testing.assert_allclose(other.normals[changed, 2], z, atol=1e-6)
     xy, xy_other = cloud.normals[changed, :2], other.normals[changed, :2]
     cosine = (xy * xy_other).sum(1) / np.linalg.norm(xy, axis=1) / np.linalg.norm(xy_other, axis=1)
     np.testing.assert_allclose(cosine, 1.0, atol=1e-5)

@@ -113,7 +113,7 @@ def test_cli_detection_options_reach_the_model_planner(tmp_path: Path, capsys) -
     assert options["num_centers"] == 3 and options["precision"] == "fp32"
     assert options["config"]["rank_by"] == "height" and options["config"]["min_quality"] == 0.6
     assert options["config"]["collision"]["approach_clearance"] == 0.08
-    assert options["config"]["table_normals"] == {"low": 0.001, "high": 0.015}
+    assert options["config"]["table_normals"] == {"low": 0.001, "high": 0.015, "nudge": 0.1}
     rows = list(csv.DictReader((tmp_path / "grasps.csv").open()))
     assert rows and all(float(r["quality"]) >= 0.6 for r in rows if r["outcome"] != "no_grasp")
 

@@ -415,7 +415,7 @@ def test_levelled_table_normals_are_labelled_and_rebuilt_alike(tmp_path: Path) -
     run_datagen(config, tmp_path / "data", workers=1, progress=False)
     shard = read_shard(tmp_path / "data" / shard_name(0))
     (entry,) = shard.scenes
-    assert entry["table_normals"] == {"low": 0.001, "high": 0.015}
+    assert entry["table_normals"] == {"low": 0.001, "high": 0.015, "nudge": 0.1}
     prepare_bundle([tmp_path / "data"], tmp_path / "bundle.npz", progress=False)
     back = TrainingBundle.load(tmp_path / "bundle.npz")
     points, normals = back.cloud(0)
@@ -427,7 +427,7 @@ def test_levelled_table_normals_are_labelled_and_rebuilt_alike(tmp_path: Path) -
     obs = rng.random((4000, 3)) * [0.3, 0.3, 0.02] + [0.0, 0.0, 0.05]
     cams = np.tile([0.15, -0.4, 0.6], (len(obs), 1))
     plain = scene_cloud(obs, cams, {"std_ratio": 3.0})
-    level = scene_cloud(obs, cams, {"std_ratio": 3.0, "table_normals": {"low": 0.001, "high": 0.015}})
+    level = scene_cloud(obs, cams, {"std_ratio": 3.0, "table_normals": {"low": 0.001, "high": 0.015, "nudge": 0.1}})
     height = plain.points[:, 2] - 0.05
     changed = (plain.normals != level.normals).any(axis=1)
     assert changed.any() and (height[changed] > 0.001).all() and (height[changed] < 0.015).all()
