@@ -8,7 +8,9 @@ Presets ``l1m1``, ``l2m2``, ``l3m2`` are the paper's three settings (64 sphere c
 attention hidden 64, 4 heads, alpha 64, value 16, FFN 128, 48 edge channels, 256 radial
 basis functions; U-Net levels with FPS ratios 1, 0.3, 0.3, radii 0.015, 0.03, 0.08 m, at
 most 18, 1000, 1000 neighbours, 2, 3, 2 blocks per level down and up; 15 attention
-blocks with the output block). The ``cpu-*`` presets are ours, sized for 2 CPU cores;
+blocks with the output block). ``l3m2-ref`` and ``cpu-l2m2-ref`` have the U-Net topology
+of the OrbitGrasp reference code instead (``skip_merge="scaled_sum"``; 16 attention calls
+for ``l3m2-ref``). The ``cpu-*`` presets are ours, sized for 2 CPU cores;
 ``DEFAULT_PRESET`` is the one the service loads.
 """
 
@@ -20,9 +22,13 @@ from typing import Any
 
 from .nn import ACTIVATIONS
 
+#: How the U-Net's up path meets the down path (see :class:`NetworkConfig`).
+SKIP_MERGES = ("target", "scaled_sum")
+
 __all__ = [
     "DEFAULT_PRESET",
     "PRESETS",
+    "SKIP_MERGES",
     "NetworkConfig",
     "config_from_dict",
     "config_to_dict",
@@ -47,6 +53,16 @@ class NetworkConfig:
     exact for (``None``: exact for the activation). ``ffn_grid_mlp``: the FFN's pointwise
     MLP on the sphere grid (two activations) or, if ``False``, one separable S^2 activation. ``position_scale`` (metres) divides the
     coordinates in the embedding.
+
+    ``skip_merge``: how the up path meets the down path's outputs at its level.
+    ``"target"`` (ours): only the up-sampling blocks take the down path's (last) output
+    as their targets and residual. ``"scaled_sum"`` (the OrbitGrasp reference code): every
+    down block's output at a level is a skip; at the top, the first ``blocks_down[top]``
+    up blocks continue plainly, then ``h = (h + skip) / sqrt(3)``; every further up block
+    at a level (after its up-sampling block, whose target is the last skip) has the
+    target ``(h + skip) / sqrt(3)`` and the source ``h``, the skips taken last first. It
+    needs ``blocks_up[i] == blocks_down[i]`` below the top and ``blocks_up[top] ==
+    2 blocks_down[top] - 1`` (the reference's 16 attention calls for ``(2, 3, 2)``).
     """
 
     lmax: int = 3
@@ -72,6 +88,7 @@ class NetworkConfig:
     drop_path: float = 0.05
     norm_eps: float = 1e-5
     position_scale: float = 0.05
+    skip_merge: str = "target"
 
     def __post_init__(self) -> None:
         for name in ("fps_ratios", "radii", "max_neighbors", "blocks_down", "blocks_up"):
@@ -104,6 +121,16 @@ class NetworkConfig:
             )
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"activation must be one of {ACTIVATIONS}, got {self.activation!r}")
+        if self.skip_merge not in SKIP_MERGES:
+            raise ValueError(f"skip_merge must be one of {SKIP_MERGES}, got {self.skip_merge!r}")
+        if self.skip_merge == "scaled_sum":
+            top = n - 1
+            want = tuple(self.blocks_down[:top]) + (2 * self.blocks_down[top] - 1,)
+            if min(self.blocks_down) < 1 or self.blocks_up != want:
+                raise ValueError(
+                    f"skip_merge='scaled_sum' needs blocks_down >= 1 and blocks_up == {want} "
+                    f"for blocks_down {self.blocks_down}, got blocks_up {self.blocks_up}"
+                )
         if self.grid_order is not None and self.grid_order < 1:
             raise ValueError("grid_order must be >= 1")
         for name in (
@@ -196,6 +223,9 @@ PRESETS: dict[str, NetworkConfig] = {
     "l3m2": _PAPER,
     "cpu-l2m2": _CPU.replace(lmax=2, mmax=2),
     "cpu-l3m2": _CPU,
+    # The reference code's U-Net topology: every down output a skip, merged as (h + skip) / sqrt(3).
+    "l3m2-ref": _PAPER.replace(blocks_up=(2, 3, 3), skip_merge="scaled_sum"),
+    "cpu-l2m2-ref": _CPU.replace(lmax=2, mmax=2, skip_merge="scaled_sum"),
     # A few thousand parameters: smoke tests and CI, not for grasping.
     "tiny": _PAPER.replace(
         lmax=2,

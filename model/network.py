@@ -17,7 +17,9 @@ Structure (all sizes from :class:`NetworkConfig`):
 - embedding (:class:`PointEmbedding`); down path: per level, ``blocks_down[i]``
   transformer blocks (the first, for ``i > 0``, on the down-sampling edges); up path from
   the top: ``blocks_up[i]`` blocks (the first, below the top, on the up-sampling edges
-  with the down path's level-``i`` output as target and residual: the skip connection);
+  with the down path's level-``i`` output as target and residual: the skip connection;
+  with ``skip_merge="scaled_sum"`` every down output is a skip, merged into the up
+  path's targets as ``(h + skip) / sqrt(3)``, :class:`NetworkConfig`);
   output: RMS norm and one attention block with one output channel.
 
 Ragged batches cost no padding: every op is over the concatenated points/edges.
@@ -107,6 +109,9 @@ def configure_cpu_allocator(mmap_threshold: int = 1 << 30) -> bool:
         return ok and libc.mallopt(m_trim_threshold, 2**31 - 1) == 1
     except (OSError, AttributeError):
         return False
+
+
+_SQRT3 = 3.0**0.5
 
 
 def _segment_mean_centre(points: Tensor, batch: Tensor, num_segments: int) -> Tensor:
@@ -216,20 +221,30 @@ class GraspQualityNet(nn.Module):
         top = c.num_levels - 1
         s = graph.num_segments
         h = self.embedding(points, normals)
-        skips = []
+        skips: list[list[Tensor]] = []  # per level, the output of every down block
         for i in range(c.num_levels):
             blocks = list(self.down[i])
+            outputs = []
             if i > 0:
                 h = blocks.pop(0)(h, h[graph.samples[i]], graph.down[i], graph.batches[i], s)
+                outputs.append(h)
             for blk in blocks:
                 h = blk(h, h, graph.within[i], graph.batches[i], s)
-            skips.append(h)
+                outputs.append(h)
+            skips.append(outputs or [h])
+        merged = c.skip_merge == "scaled_sum"
         for i in range(top, -1, -1):
-            blocks = list(self.up[i])
+            blocks, level, b = list(self.up[i]), skips[i], graph.batches[i]
             if i < top:
-                h = blocks.pop(0)(h, skips[i], graph.up[i + 1], graph.batches[i], s)
+                h = blocks.pop(0)(h, level.pop() if merged else level[-1], graph.up[i + 1], b, s)
+            elif merged:  # the reference's middle blocks, then the first merge
+                for blk in blocks[: c.blocks_down[top]]:
+                    h = blk(h, h, graph.within[i], b, s)
+                blocks = blocks[c.blocks_down[top] :]
+                h = (h + level.pop()) / _SQRT3
             for blk in blocks:
-                h = blk(h, h, graph.within[i], graph.batches[i], s)
+                target = (h + level.pop()) / _SQRT3 if merged else h
+                h = blk(h, target, graph.within[i], b, s)
         n = self.output_norm(h)
         return self.output(n, n, graph.within[0])[..., 0]
 

@@ -44,6 +44,8 @@ def test_paper_presets_parameter_counts():
     assert 6.5e6 < counts["l2m2"] < 9e6
     assert 12e6 < counts["l3m2"] < 15e6
     assert PRESETS["l3m2"].sphere_channels == 64 and PRESETS["l3m2"].num_attention_blocks == 15
+    # the reference code's topology: 16 attention calls
+    assert PRESETS["l3m2-ref"].num_attention_blocks == 16 and PRESETS["l3m2-ref"].skip_merge == "scaled_sum"
 
 
 def test_config_round_trip_and_unknown_keys():
@@ -68,6 +70,8 @@ def test_config_round_trip_and_unknown_keys():
         {"activation": "relu"},
         {"blocks_down": (1, 0, 1)},
         {"attention_dropout": 1.0},
+        {"skip_merge": "concat"},
+        {"skip_merge": "scaled_sum"},  # needs blocks_up (2, 3, 3) for blocks_down (2, 3, 2)
     ],
 )
 def test_config_validation(changes):
@@ -102,8 +106,10 @@ def test_network_is_equivariant(dtype):
         pytest.param("l1m1", marks=pytest.mark.slow),
         pytest.param("l2m2", marks=pytest.mark.slow),
         pytest.param("l3m2", marks=pytest.mark.slow),
+        pytest.param("l3m2-ref", marks=pytest.mark.slow),
         "cpu-l2m2",
         "cpu-l3m2",
+        "cpu-l2m2-ref",
     ],
 )
 def test_presets_are_equivariant_on_tiny_inputs(name):
@@ -111,6 +117,24 @@ def test_presets_are_equivariant_on_tiny_inputs(name):
     net = _net(cfg)
     p, n, _ = _inputs(points=30)
     assert_equivariant(_model_fn(net), [(p, POINTS), (n, VECTORS)], sh_rep(cfg.lmax), trials=1)
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_scaled_sum_skips_are_equivariant_and_change_the_network(dtype):
+    """The reference topology on SMALL's levels: (1, 1, 1) down, (1, 1, 1) up; and with two
+    blocks per level, (2, 2, 2) down and (2, 2, 3) up, every skip merged."""
+    for down, up in (((1, 1, 1), (1, 1, 1)), ((2, 2, 2), (2, 2, 3))):
+        cfg = SMALL.replace(blocks_down=down, blocks_up=up, skip_merge="scaled_sum")
+        net = _net(cfg, dtype)
+        p, n, _ = _inputs()
+        assert_equivariant(_model_fn(net), [(p, POINTS), (n, VECTORS)], sh_rep(cfg.lmax), dtype=dtype,
+                           translate=dtype == torch.float64)
+    # the same weights with the other merge give other outputs
+    plain = _net(SMALL.replace(blocks_down=(1, 1, 1), blocks_up=(1, 1, 1)), torch.float64)
+    merged = _net(SMALL.replace(blocks_down=(1, 1, 1), blocks_up=(1, 1, 1), skip_merge="scaled_sum"), torch.float64)
+    merged.load_state_dict(plain.state_dict())
+    p, n, _ = _inputs()
+    assert not torch.allclose(plain(p, n), merged(p, n))
 
 
 def test_orbit_qualities_are_invariant():
