@@ -125,7 +125,7 @@ class NetworkConfig:
             raise ValueError(f"skip_merge must be one of {SKIP_MERGES}, got {self.skip_merge!r}")
         if self.skip_merge == "scaled_sum":
             top = n - 1
-            want = tuple(self.blocks_down[:top]) + (2 * self.blocks_down[top] - 1,)
+            want = (*self.blocks_down[:top], 2 * self.blocks_down[top] - 1)
             if min(self.blocks_down) < 1 or self.blocks_up != want:
                 raise ValueError(
                     f"skip_merge='scaled_sum' needs blocks_down >= 1 and blocks_up == {want} "
