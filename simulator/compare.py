@@ -159,14 +159,38 @@ def _print(rep: dict) -> None:
         if not e["paired"]:
             print(f"{e['a']} vs {e['b']}: not the same scenes (benchmark settings differ): no paired difference")
             continue
-        def fmt(v: float, ci: list[float]) -> str:
-            mark = " *" if ci[0] > 0 or ci[1] < 0 else ""
-            return f"{100 * v:+.1f} [{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]{mark}"
-
-        print(f"{e['a']} - {e['b']} ({e['rounds']} rounds): GSR {fmt(e['gsr'], e['gsr_ci'])}, "
-              f"DR {fmt(e['dr'], e['dr_ci'])}")
+        print(f"{e['a']} - {e['b']} ({e['rounds']} rounds): GSR {_signed(e['gsr'], e['gsr_ci'])}, "
+              f"DR {_signed(e['dr'], e['dr_ci'])}")
     if any(e.get("paired") for e in rep["pairs"]):
         print("(* the 95% CI excludes zero)")
+
+
+def _signed(v: float, ci: list[float]) -> str:
+    """A paired difference in percentage points with its CI (``*``: the CI excludes zero)."""
+    mark = " *" if ci[0] > 0 or ci[1] < 0 else ""
+    return f"{100 * v:+.1f} [{100 * ci[0]:+.1f}, {100 * ci[1]:+.1f}]{mark}"
+
+
+def _markdown(rep: dict) -> None:
+    """The report as Markdown: one table row per folder, then the paired differences."""
+    kinds = sorted({k for p in rep["planners"] for k in p["outcomes"]})
+    print("| planner | runs x rounds | GSR % (mean ± std) [95 % CI] | DR % (mean ± std) [95 % CI] | attempts | "
+          + " | ".join(k.replace("_", " ") for k in kinds) + " |")
+    print("| --- " * (5 + len(kinds)) + "|")
+    for p in rep["planners"]:
+        (g, gs), (d, ds) = p["gsr"], p["dr"]
+        per_run = p["rounds"] // max(p["runs"], 1)
+        print(f"| {p['label']} | {p['runs']} x {per_run} | {100 * g:.1f} ± {100 * gs:.1f} "
+              f"[{100 * p['gsr_ci'][0]:.1f}, {100 * p['gsr_ci'][1]:.1f}] | {100 * d:.1f} ± {100 * ds:.1f} "
+              f"[{100 * p['dr_ci'][0]:.1f}, {100 * p['dr_ci'][1]:.1f}] | {p['attempts']} | "
+              + " | ".join(str(p["outcomes"].get(k, 0)) for k in kinds) + " |")
+    paired = [e for e in rep["pairs"] if e["paired"]]
+    if paired:
+        print("\nPaired differences (a − b, percentage points, bootstrap 95 % CI over the rounds both ran; "
+              "`*`: the CI excludes zero):\n")
+    for e in paired:
+        print(f"- {e['a']} − {e['b']} ({e['rounds']} rounds): GSR {_signed(e['gsr'], e['gsr_ci'])}, "
+              f"DR {_signed(e['dr'], e['dr_ci'])}")
 
 
 def _png(rep: dict, path: Path) -> None:
@@ -199,13 +223,18 @@ def compare_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples (default 2000)")
     p.add_argument("--png", type=Path, default=None, help="also draw the rates with their CIs into this PNG")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--markdown", action="store_true", help="print the report as Markdown tables (for READMEs)")
     args = p.parse_args(argv)
+    if args.json and args.markdown:
+        p.error("--json and --markdown exclude each other")
     for f in args.folders:
         if not (f / "rounds.csv").is_file() or not (f / "config.json").is_file():
             p.error(f"{f}: not a benchmark folder (no rounds.csv / config.json)")
     rep = report([load(f) for f in args.folders], resamples=args.resamples)
     if args.json:
         print(json.dumps(rep, indent=2))
+    elif args.markdown:
+        _markdown(rep)
     else:
         _print(rep)
     if args.png is not None:

@@ -159,6 +159,12 @@ def test_compare_reports_rates_cis_and_the_paired_difference(tmp_path, capsys):
     rep = json.loads(capsys.readouterr().out)
     p = rep["planners"][0]
     assert p["rounds"] == 2 and p["gsr_ci"][0] <= p["gsr"][0] <= p["gsr_ci"][1]
+    assert compare_main([str(tmp_path / "base"), str(tmp_path / "again"), "--markdown"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    rows = [ln for ln in lines if ln.startswith("| base") or ln.startswith("| again")]
+    assert lines[0].startswith("| planner | runs x rounds |") and len(rows) == 2
+    assert f"| 1 x 2 | {100 * p['gsr'][0]:.1f} ± 0.0" in rows[0]
+    assert any(ln.startswith("- base") and "GSR +0.0 [+0.0, +0.0]" in ln for ln in lines)
 
 
 def test_an_out_folder_of_other_settings_is_refused(tmp_path):
