@@ -17,7 +17,7 @@ import json
 import math
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -224,13 +224,21 @@ def compare_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--png", type=Path, default=None, help="also draw the rates with their CIs into this PNG")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--markdown", action="store_true", help="print the report as Markdown tables (for READMEs)")
+    p.add_argument("--names", default=None,
+                   help="comma-separated labels, one per folder (default: 'folder (planner)')")
     args = p.parse_args(argv)
     if args.json and args.markdown:
         p.error("--json and --markdown exclude each other")
+    names = None if args.names is None else [n.strip() for n in args.names.split(",")]
+    if names is not None and (len(names) != len(args.folders) or not all(names)):
+        p.error(f"--names needs {len(args.folders)} non-empty labels, one per folder, got {args.names!r}")
     for f in args.folders:
         if not (f / "rounds.csv").is_file() or not (f / "config.json").is_file():
             p.error(f"{f}: not a benchmark folder (no rounds.csv / config.json)")
-    rep = report([load(f) for f in args.folders], resamples=args.resamples)
+    folders = [load(f) for f in args.folders]
+    if names is not None:
+        folders = [replace(f, label=n) for f, n in zip(folders, names)]
+    rep = report(folders, resamples=args.resamples)
     if args.json:
         print(json.dumps(rep, indent=2))
     elif args.markdown:

@@ -165,6 +165,10 @@ def test_compare_reports_rates_cis_and_the_paired_difference(tmp_path, capsys):
     assert lines[0].startswith("| planner | runs x rounds |") and len(rows) == 2
     assert f"| 1 x 2 | {100 * p['gsr'][0]:.1f} ± 0.0" in rows[0]
     assert any(ln.startswith("- base") and "GSR +0.0 [+0.0, +0.0]" in ln for ln in lines)
+    assert compare_main([str(tmp_path / "base"), str(tmp_path / "again"), "--markdown", "--names", "one,two"]) == 0
+    assert "- one − two (2 rounds)" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        compare_main([str(tmp_path / "base"), "--names", "one,two"])
 
 
 def test_an_out_folder_of_other_settings_is_refused(tmp_path):
