@@ -93,8 +93,11 @@ def configure_cpu_allocator(mmap_threshold: int = 1 << 30) -> bool:
     0-20%: ``l3m2``, one neighbourhood, bf16: 2.65 s -> 2.13 s in one A/B run, none in
     another). Freed memory stays in the process (peak RSS stays at its high-water mark,
     ~25% higher for ``l3m2`` k = 10). Returns ``False`` where glibc's ``mallopt`` is
-    unavailable, doing nothing. Not called on import: the benchmark calls it, the service
-    may.
+    unavailable, doing nothing. Not called on import: the network bench, training and the
+    clutter-removal benchmark call it (the benchmark's default model: a k = 10 forward
+    1.62-1.69 s against 1.81-1.82 s, alternating runs, one thread, Intel Xeon with AVX512 and
+    AMX, another benchmark on the other core, no roofline taken; the same results); the
+    service may.
     """
     import ctypes
     import ctypes.util

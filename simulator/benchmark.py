@@ -547,7 +547,10 @@ def _worker(args: tuple[BenchmarkConfig, str, dict[str, Any], list[tuple[int, in
     config, planner_spec, planner_options, units, results, images = args
     import torch
 
+    from orbitgrasp.model.network import configure_cpu_allocator
+
     torch.set_num_threads(1)
+    configure_cpu_allocator()  # the network's edge tensors stay on the heap (same results, ~10% faster)
     planner = make_planner(planner_spec, gripper=gripper_preset(config.gripper), **planner_options)
 
     _rounds_in_process(config, planner, units, results.put, lambda run: _image_dir(images, config, run))

@@ -144,7 +144,11 @@ def benchmark_main(argv: Sequence[str] | None = None) -> int:
     if args.save_images and args.out is None:
         parser.error("--save-images needs --out")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from orbitgrasp.model.network import configure_cpu_allocator
+
     from .benchmark import BenchmarkConfig, default_workers, run_benchmark
+
+    configure_cpu_allocator()  # for rounds run in this process (--workers 1); workers set their own
 
     config = BenchmarkConfig(
         scene=args.scene,
