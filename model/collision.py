@@ -162,22 +162,30 @@ def hand_collision_counts(
     if g == 0 or pts.shape[0] == 0:
         return counts
     centres, halves = hand_boxes(gripper, config)
-    reach = float(np.max(np.linalg.norm(np.abs(centres) + halves, axis=1)))
+    # Each box is tested only against the points in its circumscribed ball (a point inside
+    # the box lies within |half extents| of its centre; 1 nm of slack covers rounding), not
+    # against every point within reach of the whole hand: half the work for the same counts.
+    radii = np.linalg.norm(halves, axis=1) + 1e-9
+    world_centres = pos[:, None, :] + np.einsum("gij,bj->gbi", rot, centres)  # (G, B, 3)
     tree = cKDTree(pts)
+    m = pts.shape[0]
     for lo in range(0, g, _CHUNK):
         hi = min(lo + _CHUNK, g)
-        near = tree.query_ball_point(pos[lo:hi], reach, return_sorted=False)
-        sizes = np.fromiter((len(r) for r in near), dtype=np.int64, count=hi - lo)
-        if sizes.sum() == 0:
-            continue
-        owner = np.repeat(np.arange(lo, hi), sizes)
-        index = np.fromiter((i for r in near for i in r), dtype=np.int64, count=int(sizes.sum()))
-        # Hand-frame coordinates: R^T (p - t), as rows (p - t) @ R.
-        local = np.einsum("ni,nij->nj", pts[index] - pos[owner], rot[owner])
-        inside = np.zeros(local.shape[0], dtype=bool)
-        for c, h in zip(centres, halves):
-            inside |= (np.abs(local - c) <= h).all(axis=1)
-        counts += np.bincount(owner[inside], minlength=g)
+        hits = []  # (grasp, point) pairs inside some box, as grasp * m + point
+        for b, (c, h) in enumerate(zip(centres, halves)):
+            near = tree.query_ball_point(world_centres[lo:hi, b], radii[b], return_sorted=False)
+            sizes = np.fromiter((len(r) for r in near), dtype=np.int64, count=hi - lo)
+            if sizes.sum() == 0:
+                continue
+            owner = np.repeat(np.arange(lo, hi), sizes)
+            index = np.concatenate([np.asarray(r, dtype=np.int64) for r in near])
+            # Hand-frame coordinates: R^T (p - t), as rows (p - t) @ R.
+            local = np.einsum("ni,nij->nj", pts[index] - pos[owner], rot[owner])
+            inside = (np.abs(local - c) <= h).all(axis=1)
+            hits.append(owner[inside] * m + index[inside])
+        if hits:
+            pairs = np.unique(np.concatenate(hits))  # a point in two boxes counts once
+            counts += np.bincount(pairs // m, minlength=g)
     return counts
 
 

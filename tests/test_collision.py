@@ -116,3 +116,25 @@ def test_the_collision_stage_checks_the_best_candidates_first() -> None:
         scores, positions, down, np.zeros((0, 3)), min_score=0.5, table_height=0.095, table_filter=False
     )
     assert free.tolist() == [True, True, True, True, False, False]
+
+
+def test_collision_counts_match_a_brute_force_count_over_every_point_and_box() -> None:
+    """The per-box ball culling finds exactly the points a test of every point against every
+    box finds (random hands among random points, a point in two boxes counted once)."""
+    rng = np.random.default_rng(3)
+    pos = rng.uniform(0.0, 0.3, size=(300, 3))
+    rot = Rotation.random(300, random_state=4).as_matrix()
+    pts = rng.uniform(-0.05, 0.35, size=(4000, 3))
+    config = CollisionConfig(margin=0.002)
+    got = hand_collision_counts(pos, rot, pts, config=config, table_height=0.02)
+    centres, halves = hand_boxes(PANDA, config)
+    kept = pts[pts[:, 2] >= 0.02 + config.table_margin]
+    want = np.zeros(len(pos), dtype=np.int64)
+    for g in range(len(pos)):
+        local = (kept - pos[g]) @ rot[g]
+        inside = np.zeros(len(kept), dtype=bool)
+        for c, h in zip(centres, halves):
+            inside |= (np.abs(local - c) <= h).all(axis=1)
+        want[g] = inside.sum()
+    assert want.sum() > 1000 and (want == 0).any()
+    np.testing.assert_array_equal(got, want)
