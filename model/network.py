@@ -96,8 +96,8 @@ def configure_cpu_allocator(mmap_threshold: int = 1 << 30) -> bool:
     unavailable, doing nothing. Not called on import: the network bench, training and the
     clutter-removal benchmark call it (the benchmark's default model: a k = 10 forward
     1.62-1.69 s against 1.81-1.82 s, alternating runs, one thread, Intel Xeon with AVX512 and
-    AMX, another benchmark on the other core, no roofline taken; the same results); the
-    service may.
+    AMX, another benchmark on the other core, no roofline taken; the same results), and
+    ``orbitgrasp serve`` on CPU.
     """
     import ctypes
     import ctypes.util

@@ -35,6 +35,10 @@ def serve(settings: Settings) -> None:
     answer those still running at the drain deadline with a 503, close the predictor
     (and the gRPC server): all within ``graceful_shutdown_s``."""
     configure_logging(settings.log_level, settings.log_format)
+    if settings.device == "cpu":
+        from orbitgrasp.model.network import configure_cpu_allocator
+
+        configure_cpu_allocator()  # the network's large tensors stay on the heap: no page faults per request
     app = create_app(settings)
     config = uvicorn.Config(
         app,
