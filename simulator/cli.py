@@ -80,6 +80,8 @@ def benchmark_parser() -> argparse.ArgumentParser:
     d.add_argument("--precision", choices=["fp32", "bf16", "auto"], default=None,
                    help="the in-process model's per-edge matmuls: fp32 (default; the same grasps on every "
                    "machine), bf16, or auto (bf16 only where the CPU has AMX or AVX512-BF16)")
+    d.add_argument("--device", choices=["cpu", "cuda"], default=None,
+                   help="where the in-process model runs (default cpu; every worker shares the GPU with cuda)")
     d.add_argument("--table-normals", action="store_true",
                    help="level the normals 1-15 mm above the table (for a model trained on such data)")
     d.add_argument("--no-collision-check", action="store_true",
@@ -117,7 +119,8 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
         changes["collision"] = CollisionConfig(approach_clearance=args.approach_clearance)
     planner = args.planner.strip().lower()
     if planner == "baseline":
-        if set(changes) - {"collision"} or args.num_centers is not None or args.precision is not None:
+        if (set(changes) - {"collision"} or args.num_centers is not None or args.precision is not None
+                or args.device is not None):
             parser.error("of the detection options only --no-collision-check and --approach-clearance "
                          "apply to 'baseline'")
         return {"config": replace(BaselineConfig(), **changes)} if changes else {}
@@ -126,10 +129,13 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
         options["config"] = replace(DetectionConfig(), **changes)
     if args.num_centers is not None:
         options["num_centers"] = args.num_centers
-    if args.precision is not None:
+    for name in ("precision", "device"):
+        value = getattr(args, name)
+        if value is None:
+            continue
         if planner.startswith(("http://", "https://")):
-            parser.error("--precision is the in-process model's; a service runs its own (ORBITGRASP_PRECISION)")
-        options["precision"] = args.precision
+            parser.error(f"--{name} is the in-process model's; a service runs its own (ORBITGRASP_{name.upper()})")
+        options[name] = value
     return options
 
 

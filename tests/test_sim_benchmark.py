@@ -106,11 +106,11 @@ def test_cli_detection_options_reach_the_model_planner(tmp_path: Path, capsys) -
     code = benchmark_main(
         ["--scene", "packed", "--rounds", "1", "--out", str(tmp_path), "--no-progress",
          "--num-centers", "3", "--rank-by", "height", "--min-quality", "0.6", "--approach-clearance", "0.08",
-         "--precision", "fp32", "--table-normals"]
+         "--precision", "fp32", "--table-normals", "--device", "cpu"]
     )
     assert code == 0 and "GSR" in capsys.readouterr().out
     options = json.loads((tmp_path / "config.json").read_text())["planner_options"]
-    assert options["num_centers"] == 3 and options["precision"] == "fp32"
+    assert options["num_centers"] == 3 and options["precision"] == "fp32" and options["device"] == "cpu"
     assert options["config"]["rank_by"] == "height" and options["config"]["min_quality"] == 0.6
     assert options["config"]["collision"]["approach_clearance"] == 0.08
     assert options["config"]["table_normals"] == {"low": 0.001, "high": 0.015, "nudge": 0.1}
@@ -152,6 +152,8 @@ def test_cli_collision_options_reach_the_baseline(argv: list[str], clearance, tm
         (["--planner", "baseline", "--precision", "auto"], "apply to 'baseline'"),
         (["--planner", "baseline", "--table-normals"], "apply to 'baseline'"),
         (["--planner", "http://127.0.0.1:9", "--precision", "fp32"], "ORBITGRASP_PRECISION"),
+        (["--planner", "http://127.0.0.1:9", "--device", "cpu"], "ORBITGRASP_DEVICE"),
+        (["--planner", "baseline", "--device", "cpu"], "apply to 'baseline'"),
         (["--no-collision-check", "--approach-clearance", "0.1"], "needs the collision check"),
         (["--approach-clearance", "-1"], "approach_clearance"),
     ],
