@@ -94,10 +94,12 @@ def configure_cpu_allocator(mmap_threshold: int = 1 << 30) -> bool:
     another). Freed memory stays in the process (peak RSS stays at its high-water mark,
     ~25% higher for ``l3m2`` k = 10). Returns ``False`` where glibc's ``mallopt`` is
     unavailable, doing nothing. Not called on import: the network bench, training and the
-    clutter-removal benchmark call it (the benchmark's default model: a k = 10 forward
-    1.62-1.69 s against 1.81-1.82 s, alternating runs, one thread, Intel Xeon with AVX512 and
-    AMX, another benchmark on the other core, no roofline taken; the same results), and
-    ``orbitgrasp serve`` on CPU.
+    clutter-removal benchmark call it, and ``orbitgrasp serve`` on CPU. Measured for the
+    default ``cpu-l2m2``, k = 10, float32, one thread (Intel Xeon Processor, AVX512 + AMX,
+    fp32 matmul roofline 167-172 GFLOP/s in the same run): ``orbitgrasp bench`` 1.73 and
+    1.60 s with it against 1.80 and 1.71 s without (alternating, 24-26 % of the roofline);
+    on benchmark clouds, with another job on the other core, 1.62-1.69 s against 1.81-1.82 s.
+    The results are the same.
     """
     import ctypes
     import ctypes.util

@@ -550,7 +550,7 @@ def _worker(args: tuple[BenchmarkConfig, str, dict[str, Any], list[tuple[int, in
     from orbitgrasp.model.network import configure_cpu_allocator
 
     torch.set_num_threads(1)
-    configure_cpu_allocator()  # the network's edge tensors stay on the heap (same results, ~10% faster)
+    configure_cpu_allocator()  # the network's edge tensors stay on the heap (same results, 4-10 % faster)
     planner = make_planner(planner_spec, gripper=gripper_preset(config.gripper), **planner_options)
 
     _rounds_in_process(config, planner, units, results.put, lambda run: _image_dir(images, config, run))
