@@ -337,7 +337,7 @@ def test_a_scene_that_gives_no_labels_is_counted_as_skipped(tmp_path: Path, monk
     def nothing_left(*args, **kwargs):
         raise NotEnoughPointsError("2 points after the outlier filter", field="points", needed=16, got=2)
 
-    monkeypatch.setattr(datagen, "preprocess", nothing_left)
+    monkeypatch.setattr(datagen, "scene_cloud", nothing_left)
     m = run_datagen(replace(SMALL, scenes=1), tmp_path, workers=1, progress=False)
     setting = m["settings"]["packed/single"]
     assert setting["scenes"] == 1 and setting["labels"] == 0
