@@ -614,6 +614,8 @@ class Detector:
         """
         t0 = time.perf_counter()
         pre = self.preprocess_config if workspace is None else replace(self.preprocess_config, workspace=workspace)
+        if config.table_normals is not None:
+            pre = replace(pre, horizontal_z=True)
         cloud = preprocess(points, normals=normals, camera_position=camera_position, config=pre)
         table = resolve_table(cloud.points, cloud.normals, given=config.table_height, fit=config.table_fit)
         if config.table_normals is not None and table.known and cloud.horizontal_z is not None:

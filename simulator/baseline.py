@@ -232,20 +232,19 @@ def score_candidates(
         dim=-1,
     )
     quality = (terms @ weights).clamp(0.0, 1.0)
-    if config.collision is None:
-        quality = quality.masked_fill(~valid, 0.0)
-        return _Scores(quality=quality, valid=valid, positions=positions, rotations=rotations, collisions=0)
-    free, collisions = collision_filter(
-        quality.masked_fill(~valid, -1.0).flatten().numpy(),
-        positions.reshape(-1, 3).numpy(),
-        rotations.reshape(-1, 3, 3).numpy(),
-        cloud_points,
-        min_score=config.min_quality,
-        gripper=g,
-        config=config.collision,
-        table_height=float(table_height),
-    )
-    valid = torch.from_numpy(free).view_as(valid)
+    collisions = 0
+    if config.collision is not None:
+        free, collisions = collision_filter(
+            quality.masked_fill(~valid, -1.0).flatten().numpy(),
+            positions.reshape(-1, 3).numpy(),
+            rotations.reshape(-1, 3, 3).numpy(),
+            cloud_points,
+            min_score=config.min_quality,
+            gripper=g,
+            config=config.collision,
+            table_height=float(table_height),
+        )
+        valid = torch.from_numpy(free).view_as(valid)
     quality = quality.masked_fill(~valid, 0.0)
     return _Scores(quality=quality, valid=valid, positions=positions, rotations=rotations, collisions=collisions)
 

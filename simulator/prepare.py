@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -88,14 +89,14 @@ def scene_cloud(points: np.ndarray, camera_positions: np.ndarray, entry: dict[st
     scene's table (:func:`orbitgrasp.model.table.level_normals_near_table`). Data
     generation and the rebuild for training both call it, so their clouds are the same.
     """
-    cloud = preprocess(points, camera_position=camera_positions,
-                       config=PreprocessConfig.benchmark(std_ratio=entry["std_ratio"]))
     band = entry.get("table_normals")
+    config = replace(PreprocessConfig.benchmark(std_ratio=entry["std_ratio"]), horizontal_z=band is not None)
+    cloud = preprocess(points, camera_position=camera_positions, config=config)
     if band is None:
         return cloud
     normals = level_normals_near_table(cloud.points, cloud.normals, cloud.horizontal_z, TABLE_HEIGHT,
                                        TableNormals(**band))
-    return Cloud(points=cloud.points, normals=normals, stats=cloud.stats, horizontal_z=cloud.horizontal_z)
+    return replace(cloud, normals=normals)
 
 
 def _job_config(folder: Path) -> dict[str, Any]:

@@ -210,7 +210,7 @@ def test_voxel_centroids_match_brute_force():
     rng = np.random.default_rng(4)
     pts = (rng.random((3000, 3)) * 0.1 - 0.03).astype(np.float32)
     nrm = rng.normal(size=(3000, 3)).astype(np.float32)
-    grid = voxel_downsample(pts, 0.01, nrm)
+    grid = voxel_downsample(pts, 0.01, nrm, horizontal_z=True)
     cells = np.floor(pts.astype(np.float64) / 0.01).astype(int)
     groups: dict[tuple, list[int]] = {}
     for i, c in enumerate(map(tuple, cells)):
@@ -234,15 +234,16 @@ def test_voxel_independent_of_input_order():
     pts = (rng.random((5000, 3)) * 0.3).astype(np.float32)
     pts[4900:] = pts[:100]  # exact duplicates with other normals: ties in the canonical order
     nrm = rng.normal(size=(5000, 3)).astype(np.float32)
-    a = voxel_downsample(pts, 0.0055, nrm)
+    a = voxel_downsample(pts, 0.0055, nrm, horizontal_z=True)
     perm = rng.permutation(5000)
-    b = voxel_downsample(pts[perm], 0.0055, nrm[perm])
+    b = voxel_downsample(pts[perm], 0.0055, nrm[perm], horizontal_z=True)
     np.testing.assert_array_equal(a.points, b.points)  # bitwise
     np.testing.assert_array_equal(a.normals, b.normals)
     np.testing.assert_array_equal(a.counts, b.counts)
     np.testing.assert_array_equal(a.horizontal_z, b.horizontal_z)
     without = voxel_downsample(pts, 0.0055)
     assert without.normals is None and without.horizontal_z is None
+    assert voxel_downsample(pts, 0.0055, nrm).horizontal_z is None  # only when asked
 
 
 def test_voxel_cancelling_normals_are_defined():

@@ -218,13 +218,14 @@ def test_table_normals_change_only_the_band_above_a_known_table(detector, scene)
         scene.points, camera_position=scene.camera_position, config=DetectionConfig(
             table_height=scene.table_height, min_quality=0.0, table_normals=TableNormals()), num_centers=5)
     cloud, other = plain.cloud, levelled.cloud
+    assert cloud.horizontal_z is None and other.horizontal_z is not None  # kept only when asked
     np.testing.assert_array_equal(cloud.points, other.points)
     height = cloud.points[:, 2] - scene.table_height
     band = (height > 0.001) & (height < 0.015)
     changed = (cloud.normals != other.normals).any(axis=1)
     assert changed.any() and not (changed & ~band).any()
     # a levelled normal has its voxel's most horizontal z (nudged), and its own horizontal direction
-    z = cloud.horizontal_z[changed].astype(np.float64)
+    z = other.horizontal_z[changed].astype(np.float64)
     z = np.where((np.abs(z) > 0.1) & (np.abs(z) < 0.2), z - np.sign(z) * 0.1, z)
     np.testing.assert_allclose(other.normals[changed, 2], z, atol=1e-6)
     xy, xy_other = cloud.normals[changed, :2], other.normals[changed, :2]

@@ -123,6 +123,8 @@ class PreprocessConfig:
         radius: radius outlier removal (>= 30 other points within 0.03 m, as open3d counts).
         normals: normal estimation (neighbours within 0.04 m, at most 30).
         voxel_size: voxel edge in metres (0.0055), or ``None``.
+        horizontal_z: also keep, per voxel, the z of its most horizontal normal
+            (:attr:`Cloud.horizontal_z`; off by default, set by the stages that use it).
     """
 
     workspace: Workspace | None = None
@@ -130,6 +132,7 @@ class PreprocessConfig:
     radius: RadiusOutlierConfig | None = field(default_factory=RadiusOutlierConfig)
     normals: NormalEstimationConfig | None = field(default_factory=NormalEstimationConfig)
     voxel_size: float | None = 0.0055
+    horizontal_z: bool = False
 
     @classmethod
     def benchmark(cls, *, std_ratio: float = 4.0) -> PreprocessConfig:
@@ -168,7 +171,8 @@ class Cloud:
         normals: ``(M, 3)`` float32 unit vectors (oriented towards the camera, or +z).
         stats: what each stage kept.
         horizontal_z: ``(M,)`` float32, per voxel the z of its most horizontal normal before
-            averaging (:attr:`VoxelGrid.horizontal_z`); ``None`` without the voxel stage.
+            averaging (:attr:`VoxelGrid.horizontal_z`); ``None`` unless
+            :attr:`PreprocessConfig.horizontal_z` is set and the voxel stage runs.
     """
 
     points: np.ndarray
@@ -496,7 +500,7 @@ def estimate_normals(
     return _normals(_Knn(pts, int(max_neighbors)), float(radius), int(max_neighbors), cam)
 
 
-def voxel_downsample(points: Any, voxel_size: float, normals: Any = None) -> VoxelGrid:
+def voxel_downsample(points: Any, voxel_size: float, normals: Any = None, *, horizontal_z: bool = False) -> VoxelGrid:
     """One point per occupied voxel: the centroid of the points in it.
 
     Voxels are the cells ``floor(p / voxel_size)`` of a grid anchored at the world
@@ -507,8 +511,8 @@ def voxel_downsample(points: Any, voxel_size: float, normals: Any = None) -> Vox
 
     Normals, when given, are summed per voxel and renormalised; where they cancel
     (sum shorter than 1e-6 per point) the normal of the voxel's first point in the
-    canonical order is used. Each voxel also keeps the z of its most horizontal input
-    normal (``horizontal_z``, for :func:`orbitgrasp.model.table.level_normals_near_table`).
+    canonical order is used. With ``horizontal_z`` (and normals), each voxel also keeps the
+    z of its most horizontal input normal (for :func:`orbitgrasp.model.table.level_normals_near_table`).
 
     Args:
         points: ``(N, 3)`` world points, metres.
@@ -547,7 +551,7 @@ def voxel_downsample(points: Any, voxel_size: float, normals: Any = None) -> Vox
     counts = np.diff(np.append(starts, len(c)))
     sums = np.add.reduceat(p64[order], starts, axis=0)
     centroids = (sums / counts[:, None]).astype(np.float32)
-    out_n = horizontal_z = None
+    out_n = most_horizontal = None
     if nrm is not None:
         n64 = nrm[order].astype(np.float64)
         s = np.add.reduceat(n64, starts, axis=0)
@@ -556,16 +560,20 @@ def voxel_downsample(points: Any, voxel_size: float, normals: Any = None) -> Vox
         s[cancel] = n64[starts[cancel]]
         length[cancel] = np.linalg.norm(s[cancel], axis=1)
         out_n = (s / length[:, None]).astype(np.float32)
-        horizontal_z = _most_horizontal_z(n64, starts)
-    return VoxelGrid(centroids, out_n, counts.astype(np.int64), horizontal_z)
+        if horizontal_z:
+            most_horizontal = _most_horizontal_z(n64, starts)
+    return VoxelGrid(centroids, out_n, counts.astype(np.int64), most_horizontal)
 
 
 def _most_horizontal_z(normals: np.ndarray, starts: np.ndarray) -> np.ndarray:
     """Per segment (``normals`` ``(N, 3)`` in segments beginning at ``starts``), the z of the
     unit normal with the smallest ``|z|``, the first such one on a tie: ``(M,)`` float32."""
     z = normals[:, 2] / np.linalg.norm(normals, axis=1)
-    segment = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, len(z))))
-    first = np.lexsort([np.arange(len(z)), np.abs(z), segment])[starts]  # starts stay segment starts
+    key = np.abs(z)
+    sizes = np.diff(np.append(starts, len(z)))
+    hits = np.flatnonzero(key == np.repeat(np.minimum.reduceat(key, starts), sizes))
+    segment = np.repeat(np.arange(len(starts)), sizes)[hits]
+    first = hits[np.append(True, segment[1:] != segment[:-1])]  # every segment has a hit
     return z[first].astype(np.float32)
 
 
@@ -658,7 +666,7 @@ def preprocess(
         nrm, fallbacks = result.normals, int(result.fallback.sum())
     horizontal_z = None
     if config.voxel_size is not None:
-        grid = voxel_downsample(pts, config.voxel_size, nrm)
+        grid = voxel_downsample(pts, config.voxel_size, nrm, horizontal_z=config.horizontal_z)
         pts, nrm, horizontal_z = grid.points, grid.normals, grid.horizontal_z
     assert nrm is not None
     stats = PreprocessStats(
