@@ -27,6 +27,7 @@ __all__ = [
     "fast_bf16",
     "matmul_roofline",
     "resolve_precision",
+    "usable_cores",
 ]
 
 #: ``/proc/cpuinfo`` flags of hardware bf16 matmuls (Intel AMX; AVX-512 BF16, also on AMD Zen 4).
@@ -73,6 +74,11 @@ def _read_cpuinfo(path: str = "/proc/cpuinfo") -> tuple[str, frozenset[str]]:
     return model or platform.processor() or platform.machine(), flags
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask; the CPU count where there is none)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 @lru_cache(maxsize=1)
 def cpu_info() -> CpuInfo:
     """This machine's :class:`CpuInfo` (read once)."""
@@ -81,8 +87,7 @@ def cpu_info() -> CpuInfo:
         capability = torch.backends.cpu.get_cpu_capability()
     except AttributeError:  # pragma: no cover - older torch
         capability = "unknown"
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return CpuInfo(model=model, flags=flags, torch_capability=str(capability), cores=cores)
+    return CpuInfo(model=model, flags=flags, torch_capability=str(capability), cores=usable_cores())
 
 
 def fast_bf16(device: torch.device | str = "cpu", *, flags: frozenset[str] | set[str] | None = None) -> bool:

@@ -48,6 +48,7 @@ from .orbit import (
     tcp_positions,
     upward_approach_mask,
 )
+from .parallel import forward_in_groups
 from .so3 import matrix_to_quaternion
 from .table import (
     TableEstimate,
@@ -311,7 +312,11 @@ def predict_coefficients(network: torch.nn.Module, hoods: Neighbourhoods, device
 
 @torch.no_grad()
 def predict_coefficients_batch(
-    network: torch.nn.Module, hoods: Sequence[Neighbourhoods], device: torch.device | str = "cpu"
+    network: torch.nn.Module,
+    hoods: Sequence[Neighbourhoods],
+    device: torch.device | str = "cpu",
+    *,
+    workers: int = 1,
 ) -> list[Tensor]:
     """One forward pass over the neighbourhoods of several clouds.
 
@@ -319,6 +324,9 @@ def predict_coefficients_batch(
     cloud) and the output is split back: ``[(P_i, K)]`` float32 on CPU, one per cloud.
     The network treats every neighbourhood on its own, so each cloud's coefficients equal
     those of a pass over that cloud alone up to float rounding (measured: 2e-9).
+    ``workers > 1`` (CPU) splits the batch into that many groups of neighbourhoods run in
+    parallel threads (:func:`~orbitgrasp.model.parallel.forward_in_groups`; equal up to
+    float rounding).
     """
     if not hoods:
         return []
@@ -336,7 +344,10 @@ def predict_coefficients_batch(
     was_training = network.training
     network.eval()
     try:
-        out = network(points.to(device), normals.to(device), batch.to(device))
+        out = forward_in_groups(
+            network, points.to(device), normals.to(device), batch.to(device),
+            workers if torch.device(device).type == "cpu" else 1,
+        )
     finally:
         network.train(was_training)
     return list(out.float().cpu().split(sizes))
@@ -578,6 +589,9 @@ class Detector:
             ``(P, K)`` SH coefficients (:class:`orbitgrasp.model.network.GraspQualityNet`).
         preprocess_config, neighbourhood_config: defaults of the first two stages.
         device: where the network runs.
+        forward_workers: on CPU, threads that share each forward pass, each taking a group
+            of whole neighbourhoods (:mod:`orbitgrasp.model.parallel`; run with
+            ``torch.set_num_threads(1)``). 1 (the default) is one plain pass.
     """
 
     def __init__(
@@ -587,11 +601,15 @@ class Detector:
         preprocess_config: PreprocessConfig = PreprocessConfig(),
         neighbourhood_config: NeighbourhoodConfig = NeighbourhoodConfig(),
         device: torch.device | str = "cpu",
+        forward_workers: int = 1,
     ) -> None:
+        if not isinstance(forward_workers, int) or forward_workers < 1:
+            raise ValueError(f"forward_workers must be an int >= 1, got {forward_workers!r}")
         self.network = network.to(device).eval()
         self.preprocess_config = preprocess_config
         self.neighbourhood_config = neighbourhood_config
         self.device = torch.device(device)
+        self.forward_workers = forward_workers
 
     # ------------------------------------------------------------------ stages
     def prepare(
@@ -641,7 +659,7 @@ class Detector:
 
     def predict(self, hoods: Sequence[Neighbourhoods]) -> list[Tensor]:
         """The network over the neighbourhoods of one or several clouds (one forward pass)."""
-        return predict_coefficients_batch(self.network, hoods, self.device)
+        return predict_coefficients_batch(self.network, hoods, self.device, workers=self.forward_workers)
 
     def finish(
         self,

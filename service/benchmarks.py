@@ -203,6 +203,12 @@ def full_frame(url: str, requests: int, token: str | None = None) -> list[dict[s
     return rows
 
 
+def _compute(card: dict[str, Any]) -> str:
+    """The server's compute threads, as its ``/v1/model`` card gives them."""
+    return (f"forward workers {card.get('forward_workers', '?')}, torch threads {card.get('torch_threads', '?')}, "
+            f"{card.get('edge_precision', '?')} edges")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--url", help="measure this running service instead of starting one")
@@ -232,7 +238,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         card = httpx.get(f"{url}/v1/model", headers={"authorization": f"Bearer {args.token}"} if args.token else None).json()
         if args.full_frame:
-            print(f"model {card.get('name')}, whole 640 x 480 frames, float32 bodies, {os.cpu_count()} CPUs")
+            print(f"model {card.get('name')}, whole 640 x 480 frames, float32 bodies, {os.cpu_count()} CPUs, "
+                  f"{_compute(card)}")
             print(f"{'case':15} {'points':>7} {'n':>3} {'p50 s':>7} {'p99 s':>7} {'parse':>6} {'prep':>6} "
                   f"{'queue':>6} {'infer':>6} {'post':>6} {'grasps':>6}")
             for r in full_frame(url, args.requests, args.token):
@@ -241,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
                       f"{r['grasps']:6.0f}")
             return 0
         print(f"model {card.get('name')} ({card.get('preset') or card.get('config', {}).get('lmax')}), "
-              f"{args.points} points, k = {args.num_centers}, {os.cpu_count()} CPUs")
+              f"{args.points} points, k = {args.num_centers}, {os.cpu_count()} CPUs, {_compute(card)}")
         print(f"{'format':7} {'clients':>7} {'n':>4} {'p50 s':>7} {'p99 s':>7} {'req/s':>6} {'queue s':>8} "
               f"{'overhead ms':>11} {'in server':>9} {'batch':>5}")
         for fmt in args.formats.split(","):

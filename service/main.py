@@ -165,17 +165,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
         from .predictor import Predictor
 
-        if settings.torch_threads is not None:
-            import torch
-
-            torch.set_num_threads(settings.torch_threads)
         app.state.ready = False
         detector, card = await asyncio.to_thread(load_detector, settings.model_path, model=settings.model, device=settings.device, precision=settings.precision)
         card = {**card, "device": settings.device}
         predictor = Predictor.from_settings(detector, card, settings, metrics=metrics)
         app.state.predictor = predictor
         lifecycle.predictor = predictor
-        app.state.model_card = card
+        card = app.state.model_card = predictor.card
         metrics.model.info({k: str(card.get(k)) for k in ("name", "version", "trained", "device")})
         grpc_server = None
         try:

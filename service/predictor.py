@@ -142,10 +142,21 @@ class Predictor:
     @classmethod
     def from_settings(cls, detector: Detector, card: dict[str, Any], settings: Settings,
                       *, metrics: Metrics | None = None) -> Predictor:
-        """The predictor that ``settings`` describe (the HTTP app and the Ray replicas build it so)."""
+        """The predictor that ``settings`` describe (the HTTP app and the Ray replicas build it so).
+
+        It also applies the settings' compute threads (:meth:`Settings.compute_threads`): the
+        detector's ``forward_workers`` and, where set, torch's intra-op threads (process-wide);
+        its card (``/v1/model``) gains both.
+        """
+        import torch
+
+        workers, threads = settings.compute_threads()
+        if threads is not None:
+            torch.set_num_threads(threads)
+        detector.forward_workers = workers
         return cls(
             detector,
-            card,
+            {**card, "forward_workers": workers, "torch_threads": torch.get_num_threads()},
             metrics=metrics,
             batch_max_size=settings.batch_max_size,
             batch_max_neighbourhoods=settings.batch_max_neighbourhoods,

@@ -60,6 +60,7 @@ class GraspDeployment:
         detector, card = load_detector(s.model_path, model=s.model, device=s.device, precision=s.precision)
         self.card = {**card, "device": s.device}
         self.predictor = Predictor.from_settings(detector, self.card, s, metrics=Metrics())
+        self.card = self.predictor.card
         self.body_budget = codec.BodyBudget(s.max_inflight_body_bytes, s.retry_after_s)
         if s.warm_up:
             self.predictor.warm_up()

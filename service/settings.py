@@ -8,6 +8,7 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from orbitgrasp.model.cpu import usable_cores
 from orbitgrasp.model.default import BUNDLED_MODELS
 
 __all__ = ["Settings"]
@@ -39,7 +40,14 @@ class Settings(BaseSettings):
         description="the network's per-edge matmuls: fp32 (the same answers on every machine), bf16, or auto "
         "(bf16 only where the CPU has AMX or AVX512-BF16, or the GPU supports it); /v1/model says which runs",
     )
-    torch_threads: int | None = Field(None, ge=1, description="torch intra-op threads (None: torch's default)")
+    forward_workers: int | None = Field(
+        None, ge=1,
+        description="CPU threads that share each forward pass, each taking a group of whole neighbourhoods "
+        "(None: one per usable core on CPU; always 1 on CUDA)",
+    )
+    torch_threads: int | None = Field(
+        None, ge=1, description="torch intra-op threads (None: 1 when forward_workers > 1, else torch's default)"
+    )
     warm_up: bool = Field(True, description="one detection on a synthetic scene before /readyz says ready")
     viewer: bool = Field(False, description="serve the interactive 3-D viewer at /viewer (keep off in production)")
 
@@ -50,6 +58,19 @@ class Settings(BaseSettings):
     # --- security
     token: SecretStr | None = Field(None, description="if set, every API route needs 'Authorization: Bearer <token>'")
     cors_origins: list[str] = Field(default_factory=list, description="allowed CORS origins; empty: CORS off")
+
+    def compute_threads(self) -> tuple[int, int | None]:
+        """``(forward workers, torch intra-op threads to set or None)`` for this device.
+
+        On CPU the default preset's small operations do not share well across torch's
+        intra-op threads, but whole groups of neighbourhoods do (:mod:`orbitgrasp.model.parallel`),
+        so by default each core runs a group with one intra-op thread.
+        """
+        if self.device != "cpu":
+            return 1, self.torch_threads
+        workers = self.forward_workers or usable_cores()
+        threads = self.torch_threads if self.torch_threads is not None else (1 if workers > 1 else None)
+        return workers, threads
 
     @field_validator("token", mode="before")
     @classmethod

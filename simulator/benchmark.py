@@ -54,6 +54,7 @@ from typing import Any
 
 import numpy as np
 
+from orbitgrasp.model.cpu import usable_cores
 from orbitgrasp.model.detection import Grasps
 from orbitgrasp.model.grasp import GRIPPERS, gripper_preset
 
@@ -63,8 +64,8 @@ from .execution import ExecutionConfig, GraspOutcome, execute_grasp
 from .hand import Hand, resolve_hand_urdf
 from .objects import ObjectSet, resolve
 from .plan_types import GraspPlanner
-from .policy import GraspPolicy
 from .planners import make_planner
+from .policy import GraspPolicy
 from .scene import TABLE_HEIGHT, Scene
 from .tsdf import observe_tsdf
 
@@ -592,7 +593,7 @@ def _check_resumable(out: Path, record: dict[str, Any]) -> None:
 
 def default_workers() -> int:
     """All the cores this process may use."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return usable_cores()
 
 
 def run_benchmark(

@@ -302,6 +302,20 @@ def test_bench_list_and_small_run(capsys):
     assert 0 < rec["roofline_frac"] == pytest.approx(rec["gflops_per_s"] / (roof[rec["dtype"]] or roof["fp32"]))
 
 
+def test_bench_forward_workers_time_the_grouped_forward(capsys):
+    threads = torch.get_num_threads()
+    try:
+        args = ["--preset", "tiny", "--k", "2", "--points", "100", "--repeat", "1", "--json", "--dtype", "fp32"]
+        assert bench_main([*args, "--forward-workers", "2"]) == 0
+    finally:
+        torch.set_num_threads(threads)
+    rec = json.loads(capsys.readouterr().out.splitlines()[-1])
+    # the groups each run on one torch thread, and no training step is timed in this mode
+    assert rec["forward_workers"] == 2 and rec["threads"] == 1 and rec["forward_backward_s"] is None
+    assert rec["forward_s"] > 0 and rec["roofline_gflops_per_s"]["fp32"] > 0
+    assert bench_main(["--forward-workers", "0"]) == 2
+
+
 def test_checkpointing_gives_the_same_gradients():
     cfg = SMALL.replace(attention_dropout=0.0, projection_dropout=0.0, drop_path=0.0)
     p, n, _ = _inputs()

@@ -1,8 +1,11 @@
 """The pipeline stages the service relies on (model level, no server): batched prediction,
-table fitting, the hand-versus-cloud collision check, target selection, clouds anywhere."""
+table fitting, the hand-versus-cloud collision check, target selection, clouds anywhere, and
+one forward shared by threads over groups of neighbourhoods (with the service's settings for it)."""
 
 from __future__ import annotations
 
+import itertools
+import threading
 from dataclasses import replace
 
 import numpy as np
@@ -27,9 +30,11 @@ from orbitgrasp.model.detection import (
 from orbitgrasp.model.errors import EmptyCloudError, InvalidInputError
 from orbitgrasp.model.grasp import PANDA
 from orbitgrasp.model.network import GraspQualityNet
+from orbitgrasp.model.parallel import forward_in_groups, segment_groups
 from orbitgrasp.model.synthetic import synthetic_depth_scene
 from orbitgrasp.model.table import TableFitConfig, fit_table, resolve_table
 from orbitgrasp.model.target import Target
+from orbitgrasp.service.settings import Settings
 
 
 @pytest.fixture(scope="module")
@@ -167,3 +172,108 @@ def test_a_cloud_anywhere_in_space_gives_the_same_grasps_moved(network, scene):
     assert len(here.grasps) == len(there.grasps) > 0
     np.testing.assert_allclose(there.grasps.positions - offset, here.grasps.positions, atol=1e-4)
     np.testing.assert_allclose(there.grasps.qualities, here.grasps.qualities, atol=1e-4)
+
+
+# --------------------------------------------------------------------------- one forward over threads
+
+
+@pytest.fixture(scope="module")
+def hoods(cloud, scene):
+    return build_neighbourhoods(cloud.points, cloud.normals, table_height=scene.table_height,
+                                config=NeighbourhoodConfig(num_centers=5))
+
+
+@pytest.mark.parametrize(
+    "offsets, groups, expected",
+    [
+        ([0, 10, 20, 30, 40], 2, [(0, 2), (2, 4)]),
+        ([0, 10, 20, 30, 40], 3, [(0, 1), (1, 3), (3, 4)]),  # cuts nearest 13.3 and 26.7 points
+        ([0, 30, 31, 32, 60], 2, [(0, 1), (1, 4)]),  # by points, not by segment count
+        ([0, 5, 10], 8, [(0, 1), (1, 2)]),  # no more groups than segments
+        ([0, 5], 4, [(0, 1)]),
+        ([0], 2, []),
+        ([0, 0, 0, 10], 2, [(0, 1), (1, 3)]),  # empty segments still belong to a group
+    ],
+)
+def test_segment_groups_are_contiguous_balanced_and_cover_every_segment(offsets, groups, expected):
+    ranges = segment_groups(offsets, groups)
+    assert ranges == expected
+    if ranges:
+        assert ranges[0][0] == 0 and ranges[-1][1] == len(offsets) - 1
+        assert all(a < b for a, b in ranges) and all(r[1] == s[0] for r, s in itertools.pairwise(ranges))
+
+
+@pytest.mark.parametrize("workers", [2, 3, 8])
+def test_groups_give_the_whole_pass_up_to_rounding(network, hoods, workers):
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.no_grad():
+            whole = network(hoods.points, hoods.normals, hoods.batch)
+            grouped = forward_in_groups(network, hoods.points, hoods.normals, hoods.batch, workers)
+        by_batch = predict_coefficients_batch(network, [hoods], workers=workers)[0]
+    finally:
+        torch.set_num_threads(threads)
+    assert grouped.shape == whole.shape
+    torch.testing.assert_close(grouped, whole, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(by_batch, whole, atol=1e-5, rtol=1e-5)
+
+
+def test_groups_run_in_separate_threads_and_keep_the_grad_mode(hoods):
+    seen: list[tuple[str, bool]] = []
+
+    def net(points, normals, batch):
+        seen.append((threading.current_thread().name, torch.is_grad_enabled()))
+        return points.sum(1, keepdim=True) + batch[:, None]  # per point: the group's local segment id
+
+    with torch.no_grad():
+        out = forward_in_groups(net, hoods.points, hoods.normals, hoods.batch, 2)
+    assert len(seen) == 2 and len({name for name, _ in seen}) == 2 and not any(g for _, g in seen)
+    # each group saw its own segments numbered from 0, and the rows come back in order
+    offsets = hoods.offsets.tolist()
+    for s0, s1 in segment_groups(offsets, 2):
+        rows = slice(offsets[s0], offsets[s1])
+        local = out[rows, 0] - hoods.points[rows].sum(1)
+        torch.testing.assert_close(local, (hoods.batch[rows] - s0).float())
+
+
+def test_an_error_in_any_group_is_raised_after_all_groups_stop(hoods):
+    done = []
+
+    def net(points, normals, batch):
+        if int(batch.numel()) and points.data_ptr() != hoods.points.data_ptr():  # not the first group
+            raise RuntimeError("group failed")
+        done.append(1)
+        return points[:, :1]
+
+    with pytest.raises(RuntimeError, match="group failed"):
+        forward_in_groups(net, hoods.points, hoods.normals, hoods.batch, 2)
+    assert done == [1]
+
+
+def test_a_detector_with_forward_workers_gives_the_same_grasps(network, scene):
+    config = DetectionConfig(table_height=scene.table_height, min_quality=0.0, collision=None)
+    plain = Detector(network).detect(scene.points, camera_position=scene.camera_position, config=config, num_centers=4)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        split = Detector(network, forward_workers=2).detect(
+            scene.points, camera_position=scene.camera_position, config=config, num_centers=4
+        )
+    finally:
+        torch.set_num_threads(threads)
+    assert len(plain.grasps) == len(split.grasps) > 0
+    np.testing.assert_allclose(split.grasps.qualities, plain.grasps.qualities, atol=1e-5)
+    np.testing.assert_allclose(split.grasps.positions, plain.grasps.positions, atol=1e-6)
+    with pytest.raises(ValueError, match="forward_workers"):
+        Detector(network, forward_workers=0)
+
+
+def test_service_compute_threads(monkeypatch):
+    monkeypatch.setattr("orbitgrasp.service.settings.usable_cores", lambda: 4)
+    assert Settings().compute_threads() == (4, 1)  # a group per core, one intra-op thread each
+    assert Settings(forward_workers=1).compute_threads() == (1, None)  # torch's own default
+    assert Settings(forward_workers=2, torch_threads=3).compute_threads() == (2, 3)
+    assert Settings(device="cuda").compute_threads() == (1, None)
+    monkeypatch.setattr("orbitgrasp.service.settings.usable_cores", lambda: 1)
+    assert Settings().compute_threads() == (1, None)

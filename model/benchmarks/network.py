@@ -35,6 +35,7 @@ from ..cloud import PreprocessConfig, farthest_point_sampling, knn, preprocess
 from ..config import DEFAULT_PRESET, PRESETS, get_preset
 from ..cpu import PRECISIONS, cpu_info, fast_bf16, matmul_roofline, resolve_precision
 from ..network import GraspQualityNet, configure_cpu_allocator
+from ..parallel import forward_in_groups
 from ..synthetic import TABLE_HEIGHT, synthetic_depth_scene
 
 __all__ = ["main", "rooflines", "synthetic_neighbourhoods", "synthetic_scene"]
@@ -148,8 +149,11 @@ def measure(
     repeat: int,
     backward: bool,
     recompute: bool | str = True,
+    forward_workers: int = 1,
 ) -> dict:
-    """One benchmark record (the keys of ``--json``)."""
+    """One benchmark record (the keys of ``--json``). ``forward_workers > 1`` times the
+    forward as that many groups of neighbourhoods in parallel threads
+    (:func:`~orbitgrasp.model.parallel.forward_in_groups`, as the service runs it)."""
     dev = torch.device(device)
     torch.manual_seed(0)
     model = GraspQualityNet(get_preset(preset)).to(dev)
@@ -163,7 +167,7 @@ def measure(
         edges = graph.edge_counts(model.config)["total"]
 
         def infer():
-            return model(p, n, b)
+            return forward_in_groups(model, p, n, b, forward_workers)
 
         fwd, peak_fwd = _timed(infer, dev, repeat)
     rec = {
@@ -181,9 +185,10 @@ def measure(
         "gflops_per_s": flops / fwd / 1e9,
         **_roofline_fields(flops / fwd / 1e9, dtype, device),
         "threads": torch.get_num_threads(),
+        "forward_workers": forward_workers,
         "cpu": cpu_info().describe(),
     }
-    if backward:
+    if backward and forward_workers == 1:
         model.train()
         model.set_checkpointing(recompute)
         rec["recompute"] = recompute
@@ -359,6 +364,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     ap.add_argument(
+        "--forward-workers",
+        type=int,
+        default=1,
+        help="time the forward as this many groups of neighbourhoods on as many threads, one "
+        "torch thread each, as the service does on CPU (replaces --threads; the roofline is "
+        "then measured on this many threads; no training step)",
+    )
+    ap.add_argument(
         "--repeat", type=int, default=3, help="timed calls per measurement (best is reported)"
     )
     ap.add_argument(
@@ -402,7 +415,10 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    torch.set_num_threads(args.threads)
+    if args.forward_workers < 1:
+        print("error: --forward-workers must be >= 1", file=sys.stderr)
+        return 2
+    torch.set_num_threads(args.threads if args.forward_workers == 1 else args.forward_workers)
     if args.device == "cpu" and not args.no_tune_malloc:
         configure_cpu_allocator()
     elif args.device == "cuda" and not torch.cuda.is_available():
@@ -441,12 +457,15 @@ def main(argv: list[str] | None = None) -> int:
     asked = args.dtype
     args.dtype = resolve_precision(asked, args.device)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    roof = rooflines(args.device)  # on the threads the forward will use
+    if args.forward_workers > 1:
+        torch.set_num_threads(1)  # each group on one thread
     if not args.json:
-        roof = rooflines(args.device)
         bf16 = f"{roof['bf16']:.0f}" if roof["bf16"] is not None else "n/a (no bf16 instructions)"
         print(f"# cpu: {cpu_info().describe()}")
         print(
             f"# device={args.device} dtype={args.dtype} ({asked}) threads={torch.get_num_threads()} "
+            f"forward_workers={args.forward_workers} "
             f"load(1 min)={load:.2f}; matmul roofline measured now: fp32 {roof['fp32']:.0f} GFLOP/s, bf16 {bf16}"
         )
     ks = [args.k] if args.k else [1, 10]
@@ -482,6 +501,7 @@ def main(argv: list[str] | None = None) -> int:
                 repeat=args.repeat,
                 backward=not args.no_backward and (k == 1 or args.k is not None),
                 recompute=args.recompute,
+                forward_workers=args.forward_workers,
             )
             if args.json:
                 print(json.dumps(rec))

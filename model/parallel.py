@@ -1,0 +1,103 @@
+"""One forward pass shared by several CPU threads: the batch's neighbourhoods split into groups.
+
+The network treats every neighbourhood (segment of the ragged batch) on its own, so a
+batch can be cut between segments and each group run as its own forward, in its own
+thread; the outputs are concatenated back in order. On CPU the default preset's
+operations are small (latency-bound: edge chunks of a few thousand rows), and torch's
+intra-op threads barely share them: on 2 cores of an Intel Xeon (AMX), a k = 10 forward
+took 1.87 s on one intra-op thread, 1.89 s on two, and 1.15 s as two groups of five
+neighbourhoods on two threads with one intra-op thread each. Run it with
+``torch.set_num_threads(1)``; with more intra-op threads each group's operations
+compete for the same cores.
+
+The groups' outputs equal a whole-batch pass up to float rounding (their edge chunks
+and matmul row blocks differ: 4.8e-7 of unit-scale outputs measured), not bitwise.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+import torch
+from torch import Tensor
+
+__all__ = ["forward_in_groups", "segment_groups"]
+
+_pools: dict[int, ThreadPoolExecutor] = {}
+_pools_lock = threading.Lock()
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """A process-wide pool of ``workers`` threads (one per size, made on first use); the
+    calling thread runs a group too, so ``forward_in_groups(..., n)`` uses a pool of ``n - 1``."""
+    with _pools_lock:
+        pool = _pools.get(workers)
+        if pool is None:
+            pool = _pools[workers] = ThreadPoolExecutor(workers, thread_name_prefix="orbitgrasp-forward")
+        return pool
+
+
+def segment_groups(offsets: list[int], groups: int) -> list[tuple[int, int]]:
+    """Contiguous segment ranges ``[(s0, s1), ...]`` with about equal point counts.
+
+    ``offsets`` ``(S + 1)`` row offsets of the segments (``offsets[0] = 0``); at most
+    ``min(groups, S)`` non-empty ranges covering ``0..S`` in order. Each cut is the segment
+    boundary nearest to ``i / groups`` of the points.
+    """
+    s = len(offsets) - 1
+    n = min(groups, s)
+    if n <= 1:
+        return [(0, s)] if s > 0 else []
+    total = offsets[-1]
+    cuts = [0]
+    for i in range(1, n):
+        target = total * i / n
+        lo = cuts[-1] + 1
+        hi = s - (n - i)  # leave at least one segment for each later group
+        best = min(range(lo, hi + 1), key=lambda j: abs(offsets[j] - target))
+        cuts.append(best)
+    cuts.append(s)
+    return list(itertools.pairwise(cuts))
+
+
+def forward_in_groups(
+    network: torch.nn.Module, points: Tensor, normals: Tensor, batch: Tensor, workers: int
+) -> Tensor:
+    """``network(points, normals, batch)`` computed as up to ``workers`` groups of whole
+    segments in parallel threads: ``(P, 3), (P, 3), (P,) sorted int64 -> (P, K)``.
+
+    With ``workers <= 1`` or a single segment it is one plain call. An exception in any
+    group is raised here once every group has stopped.
+    """
+    num_segments = int(batch[-1]) + 1 if batch.numel() else 0
+    if workers <= 1 or num_segments <= 1:
+        return network(points, normals, batch)
+    counts = torch.bincount(batch, minlength=num_segments)
+    offsets = [0, *torch.cumsum(counts, 0).tolist()]
+    ranges = [r for r in segment_groups(offsets, workers) if offsets[r[1]] > offsets[r[0]]]
+    if len(ranges) <= 1:
+        return network(points, normals, batch)
+
+    grad = torch.is_grad_enabled()
+
+    def task(r: tuple[int, int]) -> Tensor:
+        a, b = offsets[r[0]], offsets[r[1]]
+        with torch.set_grad_enabled(grad):  # grad mode is per thread: carry the caller's
+            return network(points[a:b], normals[a:b], batch[a:b] - r[0])
+
+    futures = [_pool(workers - 1).submit(task, r) for r in ranges[1:]]
+    try:
+        first = task(ranges[0])  # the calling thread takes the first group
+    finally:
+        outs = []
+        error: BaseException | None = None
+        for f in futures:
+            try:
+                outs.append(f.result())
+            except BaseException as exc:  # re-raised below, after every group stopped
+                error = error or exc
+    if error is not None:
+        raise error
+    return torch.cat([first, *outs])
