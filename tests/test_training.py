@@ -282,3 +282,66 @@ def test_a_bundle_knows_its_gripper_and_refuses_a_mix(tmp_path: Path, bundle: Tr
     mixed = replace(bundle, scenes=[{**s, "gripper": g} for s, g in zip(bundle.scenes, ["panda", "robotiq_2f85", "panda"])])
     with pytest.raises(ValueError, match="mixes"):
         bundle_gripper(mixed)
+
+
+def _no_dropout(trainer: Trainer) -> Trainer:
+    from orbitgrasp.model.nn import DropPath, EquivariantDropout, EquivariantGraphAttention
+
+    for m in trainer.model.modules():
+        if isinstance(m, (DropPath, EquivariantDropout)):
+            m.p = 0.0
+        elif isinstance(m, EquivariantGraphAttention):
+            m.attention_dropout = 0.0
+    return trainer
+
+
+def test_data_parallel_steps_equal_one_thread_s_up_to_rounding(tmp_path: Path, bundle: TrainingBundle) -> None:
+    config = replace(CFG, steps=3, batch_size=2, val_every=100, log_every=1)
+    threads = torch.get_num_threads()
+    try:
+        one = _no_dropout(Trainer(bundle, tmp_path / "one", config))
+        two = _no_dropout(Trainer(bundle, tmp_path / "two", replace(config, data_parallel=2)))
+        assert torch.get_num_threads() == 1  # each worker on one torch thread
+        for _ in range(3):
+            a, b = one.train_step(), two.train_step()
+            assert a["loss"] == pytest.approx(b["loss"], rel=1e-5) and a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-4)
+    finally:
+        torch.set_num_threads(threads)
+    for (k, x), y in zip(one.model.state_dict().items(), two.model.state_dict().values()):
+        torch.testing.assert_close(y, x, atol=1e-6, rtol=1e-5, msg=k)
+
+
+def test_data_parallel_runs_repeat_and_resume_exactly(tmp_path: Path, bundle: TrainingBundle) -> None:
+    """Dropout is on: each worker's masks come from its own (seed, step, worker) generator."""
+    config = replace(CFG, steps=4, batch_size=2, data_parallel=2, val_every=100, log_every=1)
+    threads = torch.get_num_threads()
+    try:
+        a = Trainer(bundle, tmp_path / "a", config)
+        a.fit(progress=False)
+        b = Trainer(bundle, tmp_path / "b", config)
+        b.fit(progress=False, max_steps=2)
+        b = Trainer(bundle, tmp_path / "b", config)
+        assert b.step == 2
+        b.fit(progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    for (k, x), y in zip(a.model.state_dict().items(), b.model.state_dict().values()):
+        assert torch.equal(x, y), k
+    assert [r["loss"] for r in _log(tmp_path / "a")] == [r["loss"] for r in _log(tmp_path / "b")]
+    with pytest.raises(ValueError, match="different settings"):  # it changes the run, unlike threads
+        Trainer(bundle, tmp_path / "b", replace(config, data_parallel=1))
+    with pytest.raises(ValueError, match="divide batch_size"):
+        Trainer(bundle, tmp_path / "c", replace(config, batch_size=3))
+    with pytest.raises(ValueError, match="recompute"):
+        Trainer(bundle, tmp_path / "d", replace(config, recompute="sampling"))
+
+
+def test_a_checkpoint_from_before_a_setting_existed_resumes_with_its_default(tmp_path: Path, bundle: TrainingBundle) -> None:
+    config = replace(CFG, steps=2, val_every=100)
+    Trainer(bundle, tmp_path, config).fit(progress=False, max_steps=1)
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    saved = json.loads(state["config"])
+    del saved["data_parallel"]
+    state["config"] = json.dumps(saved)
+    torch.save(state, tmp_path / "checkpoint.pt")
+    assert Trainer(bundle, tmp_path, config).step == 1

@@ -9,7 +9,7 @@ global frame, ``K = (L + 1) ** 2`` real SH coefficients in l-major order, rotati
 from ._activation import ACTIVATIONS, SeparableS2Activation, SmoothLeakyReLU, grid_activation
 from ._attention import EquivariantGraphAttention
 from ._block import TransformerBlock
-from ._drop import DropPath, EquivariantDropout
+from ._drop import DropPath, EquivariantDropout, dropout_generator
 from ._embedding import PointEmbedding
 from ._ffn import GridFeedForward
 from ._graph import EdgeSet, build_edge_set, drop_degenerate, reverse_edges
@@ -40,6 +40,7 @@ __all__ = [
     "TransformerBlock",
     "build_edge_set",
     "drop_degenerate",
+    "dropout_generator",
     "edge_wigner",
     "exact_grid_shape",
     "grid_activation",

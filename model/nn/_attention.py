@@ -31,7 +31,7 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from ._activation import SeparableS2Activation, SmoothLeakyReLU, grid_projection
-from ._drop import EquivariantDropout
+from ._drop import EquivariantDropout, dropout
 from ._edge_ops import edge_aggregate, edge_messages
 from ._graph import EdgeSet
 from ._layout import EdgeLayout, edge_wigner
@@ -216,7 +216,7 @@ class EquivariantGraphAttention(nn.Module):
         w = torch.exp(logits - peak.index_select(0, dst_local))
         denom = logits.new_zeros(n, self.heads).index_add(0, dst_local, w)
         att = (w / denom.index_select(0, dst_local)).to(msg.dtype)
-        att = F.dropout(att, self.attention_dropout, self.training)
+        att = dropout(att, self.attention_dropout, self.training)
         # 4. values: separable S^2 activation on the edge grid, second SO(2) convolution.
         # The grid part runs in float32 at least: on CPU, bf16 elementwise ops and these small
         # batched products are slower than float32 ones (measured), and it keeps sigma accurate.

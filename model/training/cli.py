@@ -40,6 +40,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--device", default="cuda" if _cuda() else "cpu")
     p.add_argument("--threads", type=int, default=None, help="CPU threads for torch")
+    p.add_argument("--data-parallel", type=int, default=d.data_parallel, metavar="N",
+                   help="CPU threads that share each step, each with batch-size / N neighbourhoods and one "
+                   "torch thread (on a few cores faster than torch's own threads for the default preset; "
+                   "needs --recompute none)")
     p.add_argument("--edge-dtype", choices=["auto", "fp32", "bf16"], default=d.edge_dtype,
                    help="dtype of the attention's per-edge matmuls (auto: bf16 where the CPU has AMX or "
                    "AVX512-BF16 or the GPU supports it, else fp32)")

@@ -35,6 +35,7 @@ import os
 import signal
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import IO, Any
@@ -48,6 +49,7 @@ from orbitgrasp.model.config import DEFAULT_PRESET, config_to_dict, get_preset
 from orbitgrasp.model.cpu import PRECISIONS, resolve_precision
 from orbitgrasp.model.data.bundle import TrainingBundle
 from orbitgrasp.model.network import GraspQualityNet
+from orbitgrasp.model.nn import dropout_generator
 from orbitgrasp.model.orbit import orbit_logits
 from orbitgrasp.model.weights_io import load_weights, save_weights, sha256_file, tensor_checksum
 
@@ -82,6 +84,12 @@ class TrainConfig:
     device: str = "cpu"
     amp: bool = True  # bf16 autocast on CUDA (ignored on CPU)
     threads: int | None = None  # torch intra-op threads on CPU (None: torch's default)
+    # CPU threads that share each step, each with batch_size / data_parallel neighbourhoods
+    # and one torch thread (its own forward and backward; the gradients add up): on a few
+    # cores the default preset's small operations share cores this way, not through
+    # torch's intra-op threads. Each thread's dropout masks come from a generator seeded
+    # by (seed, step, thread), so results do not depend on timing. Needs recompute "none".
+    data_parallel: int = 1
     # per-edge matmuls of the attention in "fp32" or "bf16" (node features, norms and sums
     # stay float32); "auto": bf16 where the hardware has bf16 matmuls (AMX / AVX512-BF16 on
     # CPU, a bf16 GPU), else fp32 (orbitgrasp.model.cpu.resolve_precision)
@@ -142,9 +150,20 @@ class Trainer:
         self.config = config
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
-        if config.threads:
-            torch.set_num_threads(config.threads)
         self.device = torch.device(config.device)
+        if config.data_parallel < 1 or config.batch_size % config.data_parallel:
+            raise ValueError(f"data_parallel ({config.data_parallel}) must be >= 1 and divide batch_size "
+                             f"({config.batch_size})")
+        if config.data_parallel > 1 and (self.device.type != "cpu" or config.recompute != "none"):
+            raise ValueError("data_parallel > 1 is for CPU training without recomputation (recompute 'none'): "
+                             "a recomputed block would redraw its dropout masks from the global generator")
+        if config.data_parallel > 1:
+            if config.threads not in (None, 1):
+                log.warning("data_parallel %d: torch runs one intra-op thread per worker, not %d",
+                            config.data_parallel, config.threads)
+            torch.set_num_threads(1)
+        elif config.threads:
+            torch.set_num_threads(config.threads)
         if config.targets not in ("feasible", "all"):
             raise ValueError(f"targets must be 'feasible' or 'all', got {config.targets!r}")
         if config.edge_dtype not in PRECISIONS:
@@ -182,6 +201,7 @@ class Trainer:
         #: the best validation AP so far and its step (``best.safetensors`` holds those weights)
         self.best_ap, self.best_step = -1.0, -1
         self._stop = False
+        self._pool: ThreadPoolExecutor | None = None  # data_parallel's threads, made on the first step
         if (self.out / "checkpoint.pt").exists():
             self._load_checkpoint()
 
@@ -223,9 +243,10 @@ class Trainer:
     def _load_checkpoint(self) -> None:
         state = torch.load(self.out / "checkpoint.pt", map_location=self.device, weights_only=True)
         saved = json.loads(state["config"])
-        mine = self.config.to_dict()
+        mine, defaults = self.config.to_dict(), TrainConfig().to_dict()
         ignore = {"device", "threads", "checkpoint_minutes", "log_every", "amp", "recompute", "edge_dtype"}
-        diff = {k for k in mine if k not in ignore and saved.get(k) != mine[k]}
+        # a setting added since the checkpoint was written had its default there
+        diff = {k for k in mine if k not in ignore and saved.get(k, defaults[k]) != mine[k]}
         if diff:
             raise ValueError(f"{self.out} holds a run with different settings: {sorted(diff)}")
         self.model.load_state_dict(state["model"])
@@ -276,13 +297,36 @@ class Trainer:
             start += size
         return logits, labels
 
+    def _backward_group(self, examples: list[Example], group: int) -> tuple[Tensor, list[Tensor], list[Tensor]]:
+        """Forward and backward of one data-parallel group (in its own thread): its share of
+        the step's loss (the mean over the whole batch), its logits and labels."""
+        seed = np.random.default_rng([self.config.seed, 2, self.step, group]).integers(2**63)
+        with torch.enable_grad(), dropout_generator(torch.Generator().manual_seed(int(seed))):
+            logits, labels = self._forward(examples)
+            loss = torch.stack([balanced_bce(lg, lb) for lg, lb in zip(logits, labels)]).sum()
+            loss = loss / self.config.batch_size
+            loss.backward()
+        return loss.detach(), [lg.detach() for lg in logits], labels
+
     def train_step(self) -> dict[str, float]:
         self.model.train()
         examples = self._examples_for_step(self.step)
-        logits, labels = self._forward(examples)
-        loss = torch.stack([balanced_bce(lg, lb) for lg, lb in zip(logits, labels)]).mean()
         self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        if self.config.data_parallel == 1:
+            logits, labels = self._forward(examples)
+            loss = torch.stack([balanced_bce(lg, lb) for lg, lb in zip(logits, labels)]).mean()
+            loss.backward()
+        else:
+            share = self.config.batch_size // self.config.data_parallel
+            groups = [examples[i : i + share] for i in range(0, len(examples), share)]
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(len(groups), thread_name_prefix="orbitgrasp-train")
+            futures = [self._pool.submit(self._backward_group, g, j) for j, g in enumerate(groups)]
+            wait(futures)  # every group has stopped before a failure is raised
+            parts = [f.result() for f in futures]
+            loss = torch.stack([p[0] for p in parts]).sum()
+            logits = [lg for p in parts for lg in p[1]]
+            labels = [lb for p in parts for lb in p[2]]
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip)
         self.optimizer.step()
         self.scheduler.step()
