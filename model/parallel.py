@@ -1,4 +1,5 @@
-"""One forward pass shared by several CPU threads: the batch's neighbourhoods split into groups.
+"""Work shared by several CPU threads: one forward pass over groups of neighbourhoods, and
+:func:`map_in_threads` for numpy work that releases the GIL (the preprocessing's normals).
 
 The network treats every neighbourhood (segment of the ragged batch) on its own, so a
 batch can be cut between segments and each group run as its own forward, in its own
@@ -18,25 +19,56 @@ from __future__ import annotations
 
 import itertools
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor, wait
+from typing import TypeVar
 
 import torch
 from torch import Tensor
 
-__all__ = ["forward_in_groups", "segment_groups"]
+__all__ = ["forward_in_groups", "map_in_threads", "segment_groups"]
 
-_pools: dict[int, ThreadPoolExecutor] = {}
+T = TypeVar("T")
+
+_pools: dict[tuple[str, int], ThreadPoolExecutor] = {}
 _pools_lock = threading.Lock()
 
 
-def _pool(workers: int) -> ThreadPoolExecutor:
-    """A process-wide pool of ``workers`` threads (one per size, made on first use); the
-    calling thread runs a group too, so ``forward_in_groups(..., n)`` uses a pool of ``n - 1``."""
+def thread_pool(workers: int, purpose: str) -> ThreadPoolExecutor:
+    """A process-wide pool of ``workers`` threads for one ``purpose`` (made on first use).
+
+    The calling thread runs a share too, so ``n``-way work uses a pool of ``n - 1``. Each
+    purpose has its own pools, so work of one kind never waits behind another kind queued
+    in the same pool (a task that waited on its own pool could deadlock).
+    """
+    key = (purpose, workers)
     with _pools_lock:
-        pool = _pools.get(workers)
+        pool = _pools.get(key)
         if pool is None:
-            pool = _pools[workers] = ThreadPoolExecutor(workers, thread_name_prefix="orbitgrasp-forward")
+            pool = _pools[key] = ThreadPoolExecutor(workers, thread_name_prefix=f"orbitgrasp-{purpose}")
         return pool
+
+
+def map_in_threads(fn: Callable[[T], object], items: Sequence[T], workers: int, purpose: str) -> None:
+    """``fn(item)`` for every item, on up to ``workers`` threads (the caller's among them), for
+    work that releases the GIL (numpy, torch); every call has finished before the first
+    error is raised. ``fn`` must not itself use the ``purpose`` pools."""
+    shares = [items[i::workers] for i in range(min(max(workers, 1), len(items)))]
+
+    def run(share: Sequence[T]) -> None:
+        for item in share:
+            fn(item)
+
+    if len(shares) <= 1:
+        run(items)
+        return
+    futures = [thread_pool(len(shares) - 1, purpose).submit(run, share) for share in shares[1:]]
+    try:
+        run(shares[0])
+    finally:
+        wait(futures)
+    for f in futures:
+        f.result()
 
 
 def segment_groups(offsets: list[int], groups: int) -> list[tuple[int, int]]:
@@ -87,7 +119,7 @@ def forward_in_groups(
         with torch.set_grad_enabled(grad):  # grad mode is per thread: carry the caller's
             return network(points[a:b], normals[a:b], batch[a:b] - r[0])
 
-    futures = [_pool(workers - 1).submit(task, r) for r in ranges[1:]]
+    futures = [thread_pool(workers - 1, "forward").submit(task, r) for r in ranges[1:]]
     try:
         first = task(ranges[0])  # the calling thread takes the first group
     finally:

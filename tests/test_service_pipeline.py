@@ -277,3 +277,22 @@ def test_service_compute_threads(monkeypatch):
     assert Settings(device="cuda").compute_threads() == (1, None)
     monkeypatch.setattr("orbitgrasp.service.settings.usable_cores", lambda: 1)
     assert Settings().compute_threads() == (1, None)
+
+
+def test_map_in_threads_runs_every_item_and_raises_after_all_finished():
+    from orbitgrasp.model.parallel import map_in_threads
+
+    seen, names = [], set()
+
+    def fn(i):
+        names.add(threading.current_thread().name)
+        seen.append(i)
+        if i == 3:
+            raise ValueError("item 3")
+
+    with pytest.raises(ValueError, match="item 3"):
+        map_in_threads(fn, range(10), 2, "test")
+    assert sorted(seen) == list(range(10)) and len(names) == 2
+    seen.clear()
+    map_in_threads(lambda i: seen.append(i), [7], 4, "test")
+    assert seen == [7]

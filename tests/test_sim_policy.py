@@ -11,8 +11,8 @@ import pytest
 
 from orbitgrasp.model.detection import Grasps
 from orbitgrasp.simulator.benchmark import BenchmarkConfig, run_benchmark
-from orbitgrasp.simulator.policy import GraspPolicy
 from orbitgrasp.simulator.planners import make_planner
+from orbitgrasp.simulator.policy import GraspPolicy
 
 
 def _grasps(qualities, heights) -> Grasps:

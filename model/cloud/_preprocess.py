@@ -17,7 +17,9 @@ from typing import Any, NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..cpu import usable_cores
 from ..errors import EmptyCloudError, InvalidInputError, NonFiniteError
+from ..parallel import map_in_threads
 from ._validate import validate_normals, validate_points
 
 __all__ = [
@@ -437,7 +439,8 @@ def _normals(
     k = min(max_neighbors, knn.k)
     normals = np.empty((n, 3), dtype=np.float64)
     fallback = np.empty(n, dtype=bool)
-    for lo in range(0, n, _CHUNK):
+
+    def chunk(lo: int) -> None:
         hi = min(lo + _CHUNK, n)
         inside = knn.dist[lo:hi, :k] <= radius  # column 0 is the point itself (distance 0)
         count = inside.sum(axis=1)
@@ -450,6 +453,9 @@ def _normals(
         cov -= mean[:, :, None] * mean[:, None, :]
         normals[lo:hi], separated = _smallest_eigenvector(cov)
         fallback[lo:hi] = (count < 3) | ~separated
+
+    # numpy releases the GIL in these chunks' array work: one thread per core, as the k-d tree
+    map_in_threads(chunk, range(0, n, _CHUNK), usable_cores(), "preprocess")
 
     p64 = pts.astype(np.float64)
     up = np.array([0.0, 0.0, 1.0])
