@@ -50,9 +50,10 @@ def thread_pool(workers: int, purpose: str) -> ThreadPoolExecutor:
 
 
 def map_in_threads(fn: Callable[[T], object], items: Sequence[T], workers: int, purpose: str) -> None:
-    """``fn(item)`` for every item, on up to ``workers`` threads (the caller's among them), for
-    work that releases the GIL (numpy, torch); every call has finished before the first
-    error is raised. ``fn`` must not itself use the ``purpose`` pools."""
+    """``fn(item)`` for every item, on up to ``workers`` threads (the caller's among them, each
+    taking every ``workers``-th item), for work that releases the GIL (numpy, torch). An
+    error ends its thread's share; it is raised once every thread has stopped. ``fn`` must
+    not itself use the ``purpose`` pools."""
     shares = [items[i::workers] for i in range(min(max(workers, 1), len(items)))]
 
     def run(share: Sequence[T]) -> None:

@@ -279,7 +279,7 @@ def test_service_compute_threads(monkeypatch):
     assert Settings().compute_threads() == (1, None)
 
 
-def test_map_in_threads_runs_every_item_and_raises_after_all_finished():
+def test_map_in_threads_shares_the_items_and_raises_once_every_thread_stopped():
     from orbitgrasp.model.parallel import map_in_threads
 
     seen, names = [], set()
@@ -292,7 +292,11 @@ def test_map_in_threads_runs_every_item_and_raises_after_all_finished():
 
     with pytest.raises(ValueError, match="item 3"):
         map_in_threads(fn, range(10), 2, "test")
-    assert sorted(seen) == list(range(10)) and len(names) == 2
+    # the caller took 0, 2, 4, 6, 8; the pool thread 1, 3 and stopped there
+    assert sorted(seen) == [0, 1, 2, 3, 4, 6, 8] and len(names) == 2
+    seen.clear()
+    map_in_threads(lambda i: seen.append(i), range(9), 3, "test")
+    assert sorted(seen) == list(range(9))
     seen.clear()
     map_in_threads(lambda i: seen.append(i), [7], 4, "test")
     assert seen == [7]
