@@ -84,6 +84,10 @@ def benchmark_parser() -> argparse.ArgumentParser:
                    help="where the in-process model runs (default cpu; every worker shares the GPU with cuda)")
     d.add_argument("--table-normals", action="store_true",
                    help="level the normals 1-15 mm above the table (for a model trained on such data)")
+    d.add_argument("--min-center-height", type=float, default=None,
+                   help="neighbourhood centres among points this far above the table, metres (default 0.01)")
+    d.add_argument("--fewer-centers", action="store_true",
+                   help="centre on every eligible point where fewer than k are, instead of planning nothing")
     d.add_argument("--no-collision-check", action="store_true",
                    help="keep grasps whose hand meets the observed cloud (and the table)")
     d.add_argument("--approach-clearance", type=float, default=None,
@@ -120,7 +124,7 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
     planner = args.planner.strip().lower()
     if planner == "baseline":
         if (set(changes) - {"collision"} or args.num_centers is not None or args.precision is not None
-                or args.device is not None):
+                or args.device is not None or args.min_center_height is not None or args.fewer_centers):
             parser.error("of the detection options only --no-collision-check and --approach-clearance "
                          "apply to 'baseline'")
         return {"config": replace(BaselineConfig(), **changes)} if changes else {}
@@ -129,6 +133,17 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
         options["config"] = replace(DetectionConfig(), **changes)
     if args.num_centers is not None:
         options["num_centers"] = args.num_centers
+    hood: dict[str, Any] = {}
+    if args.min_center_height is not None:
+        hood["min_center_height"] = args.min_center_height
+    if args.fewer_centers:
+        hood["fewer_centers"] = True
+    if hood:
+        if planner.startswith(("http://", "https://")):
+            parser.error("--min-center-height and --fewer-centers are the in-process model's")
+        from orbitgrasp.model.cloud import NeighbourhoodConfig
+
+        options["neighbourhood"] = NeighbourhoodConfig(**hood)
     for name in ("precision", "device"):
         value = getattr(args, name)
         if value is None:

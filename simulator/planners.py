@@ -34,6 +34,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from orbitgrasp.model.cloud import (
+    NeighbourhoodConfig,
     PreprocessConfig,
     Workspace,
     estimate_normals,
@@ -159,9 +160,11 @@ class ModelPlanner:
         precision: the loaded network's per-edge matmuls, as
             :func:`~orbitgrasp.model.default.load_detector`'s (default ``fp32``: the same
             grasps on every machine; ``auto``: bf16 where the CPU has bf16 matmuls).
+        neighbourhood: the neighbourhood settings instead of the detector's (centre height,
+            ``fewer_centers``); ``num_centers`` still sets k.
 
     The detector's network is shared, not copied; only its preprocessing settings are
-    replaced by the benchmark's crop.
+    replaced by the benchmark's crop (and its neighbourhood settings by ``neighbourhood``).
     """
 
     def __init__(
@@ -175,6 +178,7 @@ class ModelPlanner:
         model: str = "default",
         workspace: Workspace | None = BENCHMARK_WORKSPACE,
         precision: str = "fp32",
+        neighbourhood: NeighbourhoodConfig | None = None,
     ) -> None:
         self.card: dict[str, Any] | None = None
         if detector is None:
@@ -185,11 +189,12 @@ class ModelPlanner:
             )
         elif weights is not None or model != "default" or precision != "fp32":
             raise ValueError("pass either a detector or weights (or a bundled model, a precision), not both")
-        if workspace is not None:
+        if workspace is not None or neighbourhood is not None:
             detector = Detector(
                 detector.network,
-                preprocess_config=replace(detector.preprocess_config, workspace=workspace),
-                neighbourhood_config=detector.neighbourhood_config,
+                preprocess_config=(detector.preprocess_config if workspace is None
+                                   else replace(detector.preprocess_config, workspace=workspace)),
+                neighbourhood_config=neighbourhood or detector.neighbourhood_config,
                 device=detector.device,
             )
         self.detector = detector

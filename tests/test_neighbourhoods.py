@@ -207,3 +207,19 @@ def test_errors():
         build_neighbourhoods(pts, nrm, table_height=TABLE, centers=np.zeros((2, 2)))
     with pytest.raises(NonFiniteError):
         build_neighbourhoods(pts, nrm, table_height=TABLE, centers=[[0, np.inf, 0]])
+
+
+def test_fewer_centers_centres_on_every_eligible_point():
+    pts, nrm = scene(seed=7, n_obj=5)
+    eligible = int((pts[:, 2] > TABLE + 0.01).sum())
+    assert 0 < eligible < 10
+    hoods = build_neighbourhoods(pts, nrm, table_height=TABLE, config=NeighbourhoodConfig(fewer_centers=True))
+    assert hoods.num_neighbourhoods == eligible
+    assert bool((hoods.centers[:, 2] > TABLE + 0.01).all())
+    # a lower centre height makes more points eligible, and with none the error stays
+    lower = build_neighbourhoods(pts, nrm, table_height=TABLE,
+                                 config=NeighbourhoodConfig(min_center_height=-1.0, fewer_centers=True))
+    assert lower.num_neighbourhoods == 10
+    with pytest.raises(NotEnoughPointsError):
+        build_neighbourhoods(pts, nrm, table_height=TABLE,
+                             config=NeighbourhoodConfig(min_center_height=5.0, fewer_centers=True))

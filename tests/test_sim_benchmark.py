@@ -118,6 +118,25 @@ def test_cli_detection_options_reach_the_model_planner(tmp_path: Path, capsys) -
     assert rows and all(float(r["quality"]) >= 0.6 for r in rows if r["outcome"] != "no_grasp")
 
 
+
+def test_cli_neighbourhood_options_reach_the_model_planner_only() -> None:
+    from orbitgrasp.model.cloud import NeighbourhoodConfig
+    from orbitgrasp.simulator.cli import _planner_options, benchmark_parser
+
+    parser = benchmark_parser()
+    args = parser.parse_args(["--min-center-height", "0.005", "--fewer-centers"])
+    options = _planner_options(args, parser)
+    assert options["neighbourhood"] == NeighbourhoodConfig(min_center_height=0.005, fewer_centers=True)
+    from orbitgrasp.simulator.planners import make_planner
+
+    planner = make_planner("model", **options)
+    assert planner.detector.neighbourhood_config == options["neighbourhood"]
+    assert planner.detector.preprocess_config.workspace is not None  # the benchmark crop stays
+    for spec in ("baseline", "http://127.0.0.1:9"):
+        with pytest.raises(SystemExit):
+            _planner_options(parser.parse_args(["--planner", spec, "--fewer-centers"]), parser)
+
+
 @pytest.mark.parametrize(
     "argv, clearance",
     [(["--no-collision-check"], None), (["--approach-clearance", "0"], 0.0), ([], "default")],

@@ -51,6 +51,9 @@ class NeighbourhoodConfig:
         min_center_height: FPS centres are drawn among points higher than
             ``table_height + min_center_height``, metres (0.01; the brief only says
             "above the table", this margin is ours).
+        fewer_centers: where fewer than ``num_centers`` points are that high, centre a
+            neighbourhood on each of them (at least one is needed) instead of raising
+            :class:`~orbitgrasp.model.errors.NotEnoughPointsError` (off by default).
     """
 
     num_centers: int = 10
@@ -60,6 +63,7 @@ class NeighbourhoodConfig:
     context_max: int = 800
     context_step: float = 0.005
     min_center_height: float = 0.01
+    fewer_centers: bool = False
 
     def __post_init__(self) -> None:
         for name in ("num_centers", "max_inner", "context_min", "context_max"):
@@ -275,7 +279,8 @@ def build_neighbourhoods(
 
     Raises:
         InvalidInputError, NonFiniteError, EmptyCloudError, ZeroNormalError: bad input.
-        NotEnoughPointsError: fewer eligible points than ``num_centers`` (field ``points``).
+        NotEnoughPointsError: fewer eligible points than ``num_centers`` (field ``points``);
+            with ``config.fewer_centers``, no eligible point at all.
     """
     if not isinstance(config, NeighbourhoodConfig):
         raise InvalidInputError("config must be a NeighbourhoodConfig", field="config")
@@ -292,7 +297,10 @@ def build_neighbourhoods(
 
     if centers is None:
         eligible = torch.nonzero(pts[:, 2] > table_height + config.min_center_height).squeeze(1)
-        if eligible.numel() < config.num_centers:
+        wanted = config.num_centers
+        if config.fewer_centers and 0 < eligible.numel() < wanted:
+            wanted = int(eligible.numel())
+        if eligible.numel() < wanted:
             raise NotEnoughPointsError(
                 f"{eligible.numel()} points lie more than {config.min_center_height} m above the "
                 f"table (z = {table_height}), fewer than num_centers={config.num_centers}",
@@ -300,7 +308,7 @@ def build_neighbourhoods(
                 needed=config.num_centers,
                 got=int(eligible.numel()),
             )
-        center_index = eligible[farthest_point_sampling(pts[eligible], config.num_centers)]
+        center_index = eligible[farthest_point_sampling(pts[eligible], wanted)]
         ctr = pts[center_index]
     else:
         ctr = _as_centers(centers, pts)
