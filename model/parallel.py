@@ -29,6 +29,7 @@ from torch import Tensor
 __all__ = ["forward_in_groups", "map_in_threads", "segment_groups"]
 
 T = TypeVar("T")
+R = TypeVar("R")
 
 _pools: dict[tuple[str, int], ThreadPoolExecutor] = {}
 _pools_lock = threading.Lock()
@@ -49,27 +50,28 @@ def thread_pool(workers: int, purpose: str) -> ThreadPoolExecutor:
         return pool
 
 
-def map_in_threads(fn: Callable[[T], object], items: Sequence[T], workers: int, purpose: str) -> None:
-    """``fn(item)`` for every item, on up to ``workers`` threads (the caller's among them, each
-    taking every ``workers``-th item), for work that releases the GIL (numpy, torch). An
-    error ends its thread's share; it is raised once every thread has stopped. ``fn`` must
-    not itself use the ``purpose`` pools."""
-    shares = [items[i::workers] for i in range(min(max(workers, 1), len(items)))]
+def map_in_threads(fn: Callable[[T], R], items: Sequence[T], workers: int, purpose: str) -> list[R]:
+    """``[fn(item) for item in items]`` on up to ``workers`` threads (the caller's among them,
+    each taking every ``workers``-th item), for work that releases the GIL (numpy, torch).
+    An error ends its thread's share; it is raised once every thread has stopped. ``fn``
+    must not itself use the ``purpose`` pools."""
+    n = min(max(workers, 1), len(items))
+    if n <= 1:
+        return [fn(item) for item in items]
+    out: list[R | None] = [None] * len(items)
 
-    def run(share: Sequence[T]) -> None:
-        for item in share:
-            fn(item)
+    def run(first: int) -> None:
+        for i in range(first, len(items), n):
+            out[i] = fn(items[i])
 
-    if len(shares) <= 1:
-        run(items)
-        return
-    futures = [thread_pool(len(shares) - 1, purpose).submit(run, share) for share in shares[1:]]
+    futures = [thread_pool(n - 1, purpose).submit(run, first) for first in range(1, n)]
     try:
-        run(shares[0])
+        run(0)
     finally:
         wait(futures)
     for f in futures:
         f.result()
+    return out  # type: ignore[return-value]
 
 
 def segment_groups(offsets: list[int], groups: int) -> list[tuple[int, int]]:
@@ -107,8 +109,9 @@ def forward_in_groups(
     num_segments = int(batch[-1]) + 1 if batch.numel() else 0
     if workers <= 1 or num_segments <= 1:
         return network(points, normals, batch)
-    counts = torch.bincount(batch, minlength=num_segments)
-    offsets = [0, *torch.cumsum(counts, 0).tolist()]
+    from .cloud import segment_offsets  # here: the cloud stages import this module
+
+    offsets = segment_offsets(batch, num_segments).tolist()
     ranges = [r for r in segment_groups(offsets, workers) if offsets[r[1]] > offsets[r[0]]]
     if len(ranges) <= 1:
         return network(points, normals, batch)
@@ -120,17 +123,4 @@ def forward_in_groups(
         with torch.set_grad_enabled(grad):  # grad mode is per thread: carry the caller's
             return network(points[a:b], normals[a:b], batch[a:b] - r[0])
 
-    futures = [thread_pool(workers - 1, "forward").submit(task, r) for r in ranges[1:]]
-    try:
-        first = task(ranges[0])  # the calling thread takes the first group
-    finally:
-        outs = []
-        error: BaseException | None = None
-        for f in futures:
-            try:
-                outs.append(f.result())
-            except BaseException as exc:  # re-raised below, after every group stopped
-                error = error or exc
-    if error is not None:
-        raise error
-    return torch.cat([first, *outs])
+    return torch.cat(map_in_threads(task, ranges, len(ranges), "forward"))

@@ -35,7 +35,6 @@ import os
 import signal
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import IO, Any
@@ -51,6 +50,7 @@ from orbitgrasp.model.data.bundle import TrainingBundle
 from orbitgrasp.model.network import GraspQualityNet
 from orbitgrasp.model.nn import dropout_generator
 from orbitgrasp.model.orbit import orbit_logits
+from orbitgrasp.model.parallel import map_in_threads
 from orbitgrasp.model.weights_io import load_weights, save_weights, sha256_file, tensor_checksum
 
 from .dataset import Example, build_examples, feasible_mask, rotate_about_z, split_scenes
@@ -201,7 +201,6 @@ class Trainer:
         #: the best validation AP so far and its step (``best.safetensors`` holds those weights)
         self.best_ap, self.best_step = -1.0, -1
         self._stop = False
-        self._pool: ThreadPoolExecutor | None = None  # data_parallel's threads, made on the first step
         if (self.out / "checkpoint.pt").exists():
             self._load_checkpoint()
 
@@ -319,11 +318,8 @@ class Trainer:
         else:
             share = self.config.batch_size // self.config.data_parallel
             groups = [examples[i : i + share] for i in range(0, len(examples), share)]
-            if self._pool is None:
-                self._pool = ThreadPoolExecutor(len(groups), thread_name_prefix="orbitgrasp-train")
-            futures = [self._pool.submit(self._backward_group, g, j) for j, g in enumerate(groups)]
-            wait(futures)  # every group has stopped before a failure is raised
-            parts = [f.result() for f in futures]
+            parts = map_in_threads(lambda job: self._backward_group(*job), [(g, j) for j, g in enumerate(groups)],
+                                   len(groups), "train")
             loss = torch.stack([p[0] for p in parts]).sum()
             logits = [lg for p in parts for lg in p[1]]
             labels = [lb for p in parts for lb in p[2]]
