@@ -119,8 +119,11 @@ class DetectionConfig:
             policy: highest TCP first among the grasps that passed ``min_quality``).
         table_normals: where the table is known, level the normals of the points in this
             band above it (:func:`orbitgrasp.model.table.level_normals_near_table`) before
-            the neighbourhoods are built; ``None`` (default): normals as estimated. For a
-            model trained on data generated with the same step (``datagen --table-normals``).
+            the neighbourhoods are built (default: 1 to 15 mm, the OrbitGrasp reference
+            code's step); ``None``: normals as estimated. The voxel normals of a low
+            object's sides lean upwards, so without it the orbit's approaches run into the
+            table and flat objects end pile rounds with no grasp (on the validation split
+            it took pile DR from 89.4 to 92.7 %, README "Near the table").
     """
 
     orbit_samples: int = 36
@@ -136,7 +139,7 @@ class DetectionConfig:
     table_filter: bool = True
     table_fit: TableFitConfig | None = None
     collision: CollisionConfig | None = field(default_factory=CollisionConfig)
-    table_normals: TableNormals | None = None
+    table_normals: TableNormals | None = field(default_factory=TableNormals)
 
     def __post_init__(self) -> None:
         if self.orbit_samples < 1:

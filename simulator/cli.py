@@ -82,12 +82,14 @@ def benchmark_parser() -> argparse.ArgumentParser:
                    "machine), bf16, or auto (bf16 only where the CPU has AMX or AVX512-BF16)")
     d.add_argument("--device", choices=["cpu", "cuda"], default=None,
                    help="where the in-process model runs (default cpu; every worker shares the GPU with cuda)")
-    d.add_argument("--table-normals", action="store_true",
-                   help="level the normals 1-15 mm above the table (for a model trained on such data)")
+    d.add_argument("--table-normals", action=argparse.BooleanOptionalAction, default=None,
+                   help="level the normals 1-15 mm above the table before the neighbourhoods are built "
+                   "(the detector's default; --no-table-normals: normals as estimated)")
     d.add_argument("--min-center-height", type=float, default=None,
-                   help="neighbourhood centres among points this far above the table, metres (default 0.01)")
-    d.add_argument("--fewer-centers", action="store_true",
-                   help="centre on every eligible point where fewer than k are, instead of planning nothing")
+                   help="neighbourhood centres among points this far above the table, metres (default 0.005)")
+    d.add_argument("--fewer-centers", action=argparse.BooleanOptionalAction, default=None,
+                   help="centre on every eligible point where fewer than k are (the default; "
+                   "--no-fewer-centers: plan nothing there)")
     d.add_argument("--no-collision-check", action="store_true",
                    help="keep grasps whose hand meets the observed cloud (and the table)")
     d.add_argument("--approach-clearance", type=float, default=None,
@@ -113,8 +115,8 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
         changes["min_quality"] = args.min_quality
     if args.rank_by is not None:
         changes["rank_by"] = args.rank_by
-    if args.table_normals:
-        changes["table_normals"] = TableNormals()
+    if args.table_normals is not None:
+        changes["table_normals"] = TableNormals() if args.table_normals else None
     if args.no_collision_check:
         if args.approach_clearance is not None:
             parser.error("--approach-clearance needs the collision check")
@@ -124,7 +126,7 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
     planner = args.planner.strip().lower()
     if planner == "baseline":
         if (set(changes) - {"collision"} or args.num_centers is not None or args.precision is not None
-                or args.device is not None or args.min_center_height is not None or args.fewer_centers):
+                or args.device is not None or args.min_center_height is not None or args.fewer_centers is not None):
             parser.error("of the detection options only --no-collision-check and --approach-clearance "
                          "apply to 'baseline'")
         return {"config": replace(BaselineConfig(), **changes)} if changes else {}
@@ -136,8 +138,8 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
     hood: dict[str, Any] = {}
     if args.min_center_height is not None:
         hood["min_center_height"] = args.min_center_height
-    if args.fewer_centers:
-        hood["fewer_centers"] = True
+    if args.fewer_centers is not None:
+        hood["fewer_centers"] = args.fewer_centers
     if hood:
         if planner.startswith(("http://", "https://")):
             parser.error("--min-center-height and --fewer-centers are the in-process model's")

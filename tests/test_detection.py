@@ -212,11 +212,12 @@ def test_near_table_normals_take_the_tilt_of_their_most_horizontal_one():
 def test_table_normals_change_only_the_band_above_a_known_table(detector, scene):
     from orbitgrasp.model.table import TableNormals
 
-    config = DetectionConfig(table_height=scene.table_height, min_quality=0.0)
+    assert DetectionConfig().table_normals == TableNormals()  # on by default
+    config = DetectionConfig(table_height=scene.table_height, min_quality=0.0, table_normals=None)
     plain = detector.prepare(scene.points, camera_position=scene.camera_position, config=config, num_centers=5)
     levelled = detector.prepare(
         scene.points, camera_position=scene.camera_position, config=DetectionConfig(
-            table_height=scene.table_height, min_quality=0.0, table_normals=TableNormals()), num_centers=5)
+            table_height=scene.table_height, min_quality=0.0), num_centers=5)
     cloud, other = plain.cloud, levelled.cloud
     assert cloud.horizontal_z is None and other.horizontal_z is not None  # kept only when asked
     np.testing.assert_array_equal(cloud.points, other.points)

@@ -36,6 +36,7 @@ def test_reference_config_and_validation():
     c = NeighbourhoodConfig()
     assert (c.num_centers, c.inner_radius, c.max_inner) == (10, 0.05, 900)
     assert (c.context_min, c.context_max, c.context_step) == (700, 800, 0.005)
+    assert (c.min_center_height, c.fewer_centers) == (0.005, True)  # ours, README "Near the table"
     assert (
         NeighbourhoodConfig.multi_view().context_min,
         NeighbourhoodConfig.multi_view().context_max,
@@ -181,8 +182,9 @@ def test_window_search_equals_the_stepping_loop():
 
 def test_errors():
     pts, nrm = scene(seed=7, n_obj=5)
+    exactly_k = NeighbourhoodConfig(min_center_height=0.01, fewer_centers=False)
     with pytest.raises(NotEnoughPointsError) as e:
-        build_neighbourhoods(pts, nrm, table_height=TABLE)
+        build_neighbourhoods(pts, nrm, table_height=TABLE, config=exactly_k)
     eligible = int((pts[:, 2] > TABLE + 0.01).sum())
     assert (
         eligible < 10
@@ -213,7 +215,7 @@ def test_fewer_centers_centres_on_every_eligible_point():
     pts, nrm = scene(seed=7, n_obj=5)
     eligible = int((pts[:, 2] > TABLE + 0.01).sum())
     assert 0 < eligible < 10
-    hoods = build_neighbourhoods(pts, nrm, table_height=TABLE, config=NeighbourhoodConfig(fewer_centers=True))
+    hoods = build_neighbourhoods(pts, nrm, table_height=TABLE, config=NeighbourhoodConfig(min_center_height=0.01))
     assert hoods.num_neighbourhoods == eligible
     assert bool((hoods.centers[:, 2] > TABLE + 0.01).all())
     # a lower centre height makes more points eligible, and with none the error stays

@@ -124,9 +124,10 @@ def test_cli_neighbourhood_options_reach_the_model_planner_only() -> None:
     from orbitgrasp.simulator.cli import _planner_options, benchmark_parser
 
     parser = benchmark_parser()
-    args = parser.parse_args(["--min-center-height", "0.005", "--fewer-centers"])
+    assert "neighbourhood" not in _planner_options(parser.parse_args([]), parser)  # the detector's own
+    args = parser.parse_args(["--min-center-height", "0.01", "--no-fewer-centers"])
     options = _planner_options(args, parser)
-    assert options["neighbourhood"] == NeighbourhoodConfig(min_center_height=0.005, fewer_centers=True)
+    assert options["neighbourhood"] == NeighbourhoodConfig(min_center_height=0.01, fewer_centers=False)
     from orbitgrasp.simulator.planners import make_planner
 
     planner = make_planner("model", **options)

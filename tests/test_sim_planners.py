@@ -378,7 +378,9 @@ def test_http_planner_refuses_options_the_service_lacks():
     with pytest.raises(ValueError, match="nms_translation"):
         HttpPlanner("http://127.0.0.1:9", config=DetectionConfig(nms_translation=0.02))
     with pytest.raises(ValueError, match="table_normals"):
-        HttpPlanner("http://127.0.0.1:9", config=DetectionConfig(table_normals=TableNormals()))
+        HttpPlanner("http://127.0.0.1:9", config=DetectionConfig(table_normals=TableNormals(high=0.02)))
+    with pytest.raises(ValueError, match="table_normals"):
+        HttpPlanner("http://127.0.0.1:9", config=DetectionConfig(table_normals=None))
     with pytest.raises(ValueError):
         HttpPlanner("http://127.0.0.1:9", num_centers=100)
     with pytest.raises(ValueError, match="collision thresholds other than approach_clearance"):

@@ -49,11 +49,13 @@ class NeighbourhoodConfig:
         context_min, context_max: the context window in points (700-800; 800-900 multi-view).
         context_step: radius step of the context search, metres (0.005).
         min_center_height: FPS centres are drawn among points higher than
-            ``table_height + min_center_height``, metres (0.01; the brief only says
-            "above the table", this margin is ours).
+            ``table_height + min_center_height``, metres (0.005; the brief only says
+            "above the table", this margin is ours: 1 cm left objects 10-12 mm tall
+            with no centre, README "Near the table").
         fewer_centers: where fewer than ``num_centers`` points are that high, centre a
             neighbourhood on each of them (at least one is needed) instead of raising
-            :class:`~orbitgrasp.model.errors.NotEnoughPointsError` (off by default).
+            :class:`~orbitgrasp.model.errors.NotEnoughPointsError` (on by default: the
+            last small object of a pile is still grasped; ``False``: exactly k or an error).
     """
 
     num_centers: int = 10
@@ -62,8 +64,8 @@ class NeighbourhoodConfig:
     context_min: int = 700
     context_max: int = 800
     context_step: float = 0.005
-    min_center_height: float = 0.01
-    fewer_centers: bool = False
+    min_center_height: float = 0.005
+    fewer_centers: bool = True
 
     def __post_init__(self) -> None:
         for name in ("num_centers", "max_inner", "context_min", "context_max"):
