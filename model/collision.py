@@ -67,8 +67,13 @@ class CollisionConfig:
             grasp back to a pre-grasp this far along ``-z`` (default 5 cm, the benchmark's
             pre-grasp distance; a robot that approaches from further back may want more).
             0 checks the grasp pose only.
-        max_checks: at most this many candidate orientations, the most probable, are
-            checked per cloud; the others are dropped when the check is on.
+        max_checks: the candidate orientations are checked, the most probable first, in
+            batches of this many; the unchecked ones are dropped when the check is on.
+        max_checks_total: while a batch leaves no candidate clear, the next is checked,
+            up to this many in all (``None``: one batch, ``max_checks``). Where the best
+            1024 all collide (a wide box whose best-scored grasps all close across it), a
+            clear grasp further down is still found; a cloud where the first batch has one
+            costs and returns the same as one batch.
     """
 
     palm_size: tuple[float, float, float] | None = None
@@ -78,6 +83,7 @@ class CollisionConfig:
     table_margin: float = 0.004
     approach_clearance: float = 0.05
     max_checks: int = 1024
+    max_checks_total: int | None = None
 
     def __post_init__(self) -> None:
         if self.palm_size is not None:
@@ -93,6 +99,16 @@ class CollisionConfig:
             raise InvalidInputError(f"max_points must be >= 0, got {self.max_points}", field="max_points")
         if self.max_checks < 1:
             raise InvalidInputError(f"max_checks must be >= 1, got {self.max_checks}", field="max_checks")
+        if self.max_checks_total is not None and self.max_checks_total < self.max_checks:
+            raise InvalidInputError(
+                f"max_checks_total must be >= max_checks ({self.max_checks}), got {self.max_checks_total}",
+                field="max_checks_total",
+            )
+
+    @property
+    def check_limit(self) -> int:
+        """How many candidates may be checked in all (``max_checks_total`` or ``max_checks``)."""
+        return self.max_checks if self.max_checks_total is None else self.max_checks_total
 
 
 def hand_boxes(gripper: GripperSpec = PANDA, config: CollisionConfig = CollisionConfig()) -> tuple[np.ndarray, np.ndarray]:
@@ -230,7 +246,8 @@ def collision_filter(
     """Which candidate grasps keep the hand clear of the observed cloud and of the table.
 
     The ``config.max_checks`` candidates of highest score at or above ``min_score`` (ties
-    in candidate order) are checked: the hand's boxes, swept along the approach
+    in candidate order) are checked, and while a batch leaves none clear the next
+    ``max_checks``, up to ``config.max_checks_total``: the hand's boxes, swept along the approach
     (:func:`hand_boxes`), may hold at most ``config.max_points`` cloud points
     (:func:`hand_collision_counts`; points within ``table_margin`` above a known table are
     the table's) and, where ``table_height`` is known and ``table_filter`` is on, their
@@ -254,13 +271,20 @@ def collision_filter(
     """
     score = np.asarray(scores).reshape(-1)
     eligible = np.flatnonzero(score >= max(min_score, _MIN_CHECKED_SCORE))
-    checked = eligible[np.argsort(-score[eligible], kind="stable")][: config.max_checks]
-    pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)[checked]
-    rot = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)[checked]
-    counts = hand_collision_counts(pos, rot, obstacles, gripper=gripper, config=config, table_height=table_height)
-    clear = counts <= config.max_points
-    if table_height is not None and table_filter:
-        clear &= hand_lowest_z(pos, rot, gripper=gripper, config=config) >= table_height
+    ranked = eligible[np.argsort(-score[eligible], kind="stable")][: config.check_limit]
+    all_pos = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    all_rot = np.asarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
     free = np.zeros(score.shape[0], dtype=bool)
-    free[checked[clear]] = True
-    return free, int((~clear).sum())
+    collided = 0
+    for lo in range(0, ranked.shape[0], config.max_checks):
+        checked = ranked[lo : lo + config.max_checks]
+        pos, rot = all_pos[checked], all_rot[checked]
+        counts = hand_collision_counts(pos, rot, obstacles, gripper=gripper, config=config, table_height=table_height)
+        clear = counts <= config.max_points
+        if table_height is not None and table_filter:
+            clear &= hand_lowest_z(pos, rot, gripper=gripper, config=config) >= table_height
+        free[checked[clear]] = True
+        collided += int((~clear).sum())
+        if clear.any():
+            break
+    return free, collided

@@ -224,8 +224,8 @@ class Funnel:
         target: those whose contact is on the target (all of them without a target).
         quality: those predicted at or above ``min_quality``.
         collision: those whose hand, swept over the approach, meets neither the cloud nor
-            the table (the most probable ``max_checks`` are checked, the rest dropped; no
-            check: ``quality``).
+            the table (the most probable ``max_checks`` are checked, more in batches up to
+            ``max_checks_total`` while none is clear, the rest dropped; no check: ``quality``).
         grasps: points left with a grasp (their best remaining orientation).
         nms: grasps left after non-maximum suppression.
         returned: grasps returned (``top_k``).

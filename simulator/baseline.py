@@ -12,7 +12,8 @@ learned quality, each candidate is scored against the observed cloud in its hand
   :class:`CollisionConfig`: the fingers, the gap behind the pads and the 20 cm hand body,
   swept back along the approach by ``approach_clearance``, hold no cloud point (points
   within ``table_margin`` of the table are the table's) and stay above the table. As in
-  the detector, only the ``max_checks`` best candidates (by quality) are checked, and
+  the detector, only the ``max_checks`` best candidates (by quality) are checked (more
+  in batches up to ``max_checks_total`` while none is clear), and
   ``collision=None`` turns the stage off (``approach_clearance=0``: the grasp pose only),
   so that both planners can be run under the same filter.
 - **support** (hard, then soft): at least ``min_points_between`` points in the closing

@@ -94,6 +94,9 @@ def benchmark_parser() -> argparse.ArgumentParser:
                    help="keep grasps whose hand meets the observed cloud (and the table)")
     d.add_argument("--approach-clearance", type=float, default=None,
                    help="metres of approach swept by the collision check (default 0.05; 0: the grasp pose only)")
+    d.add_argument("--max-checks-total", type=int, default=None,
+                   help="while a batch of 1024 checked candidates is all in collision, check the next, up to "
+                   "this many in all (default: one batch)")
     return p
 
 
@@ -106,6 +109,7 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
 
     from orbitgrasp.model.collision import CollisionConfig
     from orbitgrasp.model.detection import DetectionConfig
+    from orbitgrasp.model.errors import InvalidInputError
     from orbitgrasp.model.table import TableNormals
 
     from .baseline import BaselineConfig
@@ -117,18 +121,23 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
         changes["rank_by"] = args.rank_by
     if args.table_normals is not None:
         changes["table_normals"] = TableNormals() if args.table_normals else None
+    collision = {name: getattr(args, name) for name in ("approach_clearance", "max_checks_total")
+                 if getattr(args, name) is not None}
     if args.no_collision_check:
-        if args.approach_clearance is not None:
-            parser.error("--approach-clearance needs the collision check")
+        if collision:
+            parser.error(f"--{next(iter(collision)).replace('_', '-')} needs the collision check")
         changes["collision"] = None
-    elif args.approach_clearance is not None:
-        changes["collision"] = CollisionConfig(approach_clearance=args.approach_clearance)
+    elif collision:
+        try:
+            changes["collision"] = CollisionConfig(**collision)
+        except InvalidInputError as e:
+            parser.error(f"--{e.field.replace('_', '-')}: {e}")
     planner = args.planner.strip().lower()
     if planner == "baseline":
         if (set(changes) - {"collision"} or args.num_centers is not None or args.precision is not None
                 or args.device is not None or args.min_center_height is not None or args.fewer_centers is not None):
-            parser.error("of the detection options only --no-collision-check and --approach-clearance "
-                         "apply to 'baseline'")
+            parser.error("of the detection options only --no-collision-check, --approach-clearance and "
+                         "--max-checks-total apply to 'baseline'")
         return {"config": replace(BaselineConfig(), **changes)} if changes else {}
     options: dict[str, Any] = {}
     if changes:

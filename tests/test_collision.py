@@ -15,6 +15,7 @@ from orbitgrasp.model.collision import (
     hand_lowest_z,
 )
 from orbitgrasp.model.detection import Candidates, DetectionConfig, cloud_collision_filter
+from orbitgrasp.model.errors import InvalidInputError
 from orbitgrasp.model.grasp import PANDA
 
 IDENTITY = np.eye(3)[None]
@@ -109,6 +110,18 @@ def test_the_collision_stage_checks_the_best_candidates_first() -> None:
     few = CollisionConfig(max_checks=3)
     free, collided = collision_filter(scores, positions, down, obstacle, min_score=0.0, config=few)
     assert free.tolist() == [True, False, True, False, False, False] and collided == 1
+    # Batches: the first (2) leaves the best clear, so no more are checked ...
+    batches = CollisionConfig(max_checks=2, max_checks_total=4)
+    free, collided = collision_filter(scores, positions, down, obstacle, min_score=0.0, config=batches)
+    assert free.tolist() == [True, False, False, False, False, False] and collided == 1
+    # ... but where the best two collide, the next two are checked (and no further).
+    both = np.concatenate([obstacle, positions[0:1] + np.array([0.0, 0.0, 0.06])])
+    free, collided = collision_filter(scores, positions, down, both, min_score=0.0, config=batches)
+    assert free.tolist() == [False, False, True, True, False, False] and collided == 2
+    free, collided = collision_filter(scores, positions, down, both, min_score=0.0, config=CollisionConfig(max_checks=2))
+    assert not free.any() and collided == 2
+    with pytest.raises(InvalidInputError, match="max_checks_total"):
+        CollisionConfig(max_checks=4, max_checks_total=2)
     # A known table that the straight-down fingertips reach below drops them all.
     free, collided = collision_filter(scores, positions, down, np.zeros((0, 3)), min_score=0.5, table_height=0.095)
     assert not free.any() and collided == 4

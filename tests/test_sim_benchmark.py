@@ -164,6 +164,16 @@ def test_cli_collision_options_reach_the_baseline(argv: list[str], clearance, tm
     assert recorded is None if clearance is None else recorded["approach_clearance"] == clearance
 
 
+def test_cli_max_checks_total_reaches_both_planners_alike() -> None:
+    from orbitgrasp.simulator.cli import _planner_options, benchmark_parser
+
+    parser = benchmark_parser()
+    want = CollisionConfig(max_checks_total=4096)
+    for planner in ("model", "baseline"):
+        options = _planner_options(parser.parse_args(["--planner", planner, "--max-checks-total", "4096"]), parser)
+        assert options["config"].collision == want
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [
@@ -176,6 +186,8 @@ def test_cli_collision_options_reach_the_baseline(argv: list[str], clearance, tm
         (["--planner", "baseline", "--device", "cpu"], "apply to 'baseline'"),
         (["--no-collision-check", "--approach-clearance", "0.1"], "needs the collision check"),
         (["--approach-clearance", "-1"], "approach_clearance"),
+        (["--no-collision-check", "--max-checks-total", "4096"], "--max-checks-total needs the collision check"),
+        (["--max-checks-total", "100"], "--max-checks-total: max_checks_total must be >= max_checks (1024)"),
     ],
 )
 def test_cli_rejects_detection_options_that_cannot_apply(argv: list[str], message: str, capsys) -> None:
