@@ -255,7 +255,7 @@ def test_a_client_that_gives_up_stops_the_service_s_work(server_url):
     import time
 
     from orbitgrasp.model.synthetic import synthetic_depth_scene
-    from orbitgrasp_client import APITimeoutError
+    from orbitgrasp_client import APITimeoutError, ServiceUnavailableError
 
     def rejected() -> float:
         text = httpx.get(f"{server_url}/metrics", timeout=10).text
@@ -265,8 +265,12 @@ def test_a_client_that_gives_up_stops_the_service_s_work(server_url):
     scene = synthetic_depth_scene(seed=1)
     before = rejected()
     with OrbitGraspClient(base_url=server_url, timeout=0.5, max_retries=0) as c:
-        with pytest.raises(APITimeoutError):  # 16 neighbourhoods take seconds on a CPU
+        # 16 neighbourhoods take seconds on a CPU. The client sends its timeout as the request's
+        # deadline, so either side may give up first: the client's timeout, or the service's 503.
+        with pytest.raises((APITimeoutError, ServiceUnavailableError)) as e:
             c.detect(_subsample(scene.points, 20000), camera_position=scene.camera_position, num_centers=16)
+    if isinstance(e.value, ServiceUnavailableError):
+        assert "deadline" in str(e.value)
     deadline = time.monotonic() + 60
     while rejected() <= before and time.monotonic() < deadline:
         time.sleep(0.2)
