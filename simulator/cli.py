@@ -109,7 +109,6 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
 
     from orbitgrasp.model.collision import CollisionConfig
     from orbitgrasp.model.detection import DetectionConfig
-    from orbitgrasp.model.errors import InvalidInputError
     from orbitgrasp.model.table import TableNormals
 
     from .baseline import BaselineConfig
@@ -128,10 +127,7 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
             parser.error(f"--{next(iter(collision)).replace('_', '-')} needs the collision check")
         changes["collision"] = None
     elif collision:
-        try:
-            changes["collision"] = CollisionConfig(**collision)
-        except InvalidInputError as e:
-            parser.error(f"--{e.field.replace('_', '-')}: {e}")
+        changes["collision"] = CollisionConfig(**collision)  # a bad value: benchmark_main's usage error
     planner = args.planner.strip().lower()
     if planner == "baseline":
         if (set(changes) - {"collision"} or args.num_centers is not None or args.precision is not None

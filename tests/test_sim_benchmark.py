@@ -187,7 +187,7 @@ def test_cli_max_checks_total_reaches_both_planners_alike() -> None:
         (["--no-collision-check", "--approach-clearance", "0.1"], "needs the collision check"),
         (["--approach-clearance", "-1"], "approach_clearance"),
         (["--no-collision-check", "--max-checks-total", "4096"], "--max-checks-total needs the collision check"),
-        (["--max-checks-total", "100"], "--max-checks-total: max_checks_total must be >= max_checks (1024)"),
+        (["--max-checks-total", "100"], "max_checks_total must be >= max_checks (1024)"),
     ],
 )
 def test_cli_rejects_detection_options_that_cannot_apply(argv: list[str], message: str, capsys) -> None:
