@@ -10,7 +10,8 @@ basis functions; U-Net levels with FPS ratios 1, 0.3, 0.3, radii 0.015, 0.03, 0.
 most 18, 1000, 1000 neighbours, 2, 3, 2 blocks per level down and up; 15 attention
 blocks with the output block). ``l3m2-ref`` and ``cpu-l2m2-ref`` have the U-Net topology
 of the OrbitGrasp reference code instead (``skip_merge="scaled_sum"``; 16 attention calls
-for ``l3m2-ref``). The ``cpu-*`` presets are ours, sized for 2 CPU cores;
+for ``l3m2-ref``); ``cpu-l2m2-silu`` is ``cpu-l2m2`` with EquiformerV2's SiLU on the
+sphere grid. The ``cpu-*`` presets are ours, sized for 2 CPU cores;
 ``DEFAULT_PRESET`` is the one the service loads.
 """
 
@@ -226,6 +227,8 @@ PRESETS: dict[str, NetworkConfig] = {
     # The reference code's U-Net topology: every down output a skip, merged as (h + skip) / sqrt(3).
     "l3m2-ref": _PAPER.replace(blocks_up=(2, 3, 3), skip_merge="scaled_sum"),
     "cpu-l2m2-ref": _CPU.replace(lmax=2, mmax=2, skip_merge="scaled_sum"),
+    # EquiformerV2's and the reference code's grid activation (approximately equivariant).
+    "cpu-l2m2-silu": _CPU.replace(lmax=2, mmax=2, activation="silu"),
     # A few thousand parameters: smoke tests and CI, not for grasping.
     "tiny": _PAPER.replace(
         lmax=2,

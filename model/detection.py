@@ -53,7 +53,9 @@ from .so3 import matrix_to_quaternion
 from .table import (
     TableEstimate,
     TableFitConfig,
+    RimNormals,
     TableNormals,
+    horizontal_rims,
     level_normals_near_table,
     resolve_table,
 )
@@ -124,6 +126,11 @@ class DetectionConfig:
             object's sides lean upwards, so without it the orbit's approaches run into the
             table and flat objects end pile rounds with no grasp (on the validation split
             it took pile DR from 89.4 to 92.7 %, README "Near the table").
+        rim_normals: where the table is known and filtered against, decode the orbits of
+            the rims of flat objects with horizontal normals
+            (:func:`orbitgrasp.model.table.horizontal_rims`; by default only when the
+            plain decoding leaves no grasp, reusing the network's output); ``None``
+            (the default): never.
     """
 
     orbit_samples: int = 36
@@ -140,6 +147,7 @@ class DetectionConfig:
     table_fit: TableFitConfig | None = None
     collision: CollisionConfig | None = field(default_factory=CollisionConfig)
     table_normals: TableNormals | None = field(default_factory=TableNormals)
+    rim_normals: RimNormals | None = None
 
     def __post_init__(self) -> None:
         if self.orbit_samples < 1:
@@ -269,6 +277,10 @@ class Detection:
         target: ``(M,)`` bool, the target's points, or ``None`` without a target.
         collisions: candidate orientations dropped by the cloud collision check.
         funnel: counts after each stage (:class:`Funnel`).
+        rim_fallback: whether the grasps come from decoding the rims with horizontal
+            normals after the plain decoding left none
+            (:attr:`DetectionConfig.rim_normals`); the funnel and ``collisions`` are
+            then that decoding's.
     """
 
     grasps: Grasps
@@ -282,6 +294,7 @@ class Detection:
     target: np.ndarray | None = None
     collisions: int = 0
     funnel: Funnel = field(default_factory=Funnel)
+    rim_fallback: bool = False
 
 
 @dataclass
@@ -388,15 +401,20 @@ def orbit_candidates(
     *,
     table_height: float | None,
     generator: torch.Generator | None = None,
+    rims: RimNormals | None = None,
 ) -> Candidates:
     """Decode the orbit of every inner point into poses, logits and filter masks.
 
     ``table_height``: z of the table the finger boxes are backed off from
     (:func:`~orbitgrasp.model.orbit.table_backoff`; metres); ``None``: no back-off.
+    ``rims``: with a ``table_height``, decode the rims' orbits with horizontal normals
+    (:func:`~orbitgrasp.model.table.horizontal_rims`); ``None``: the points' own.
     """
     inner = hoods.inner
     contacts = hoods.points[inner] + hoods.means[hoods.batch[inner]]
     normals = hoods.normals[inner]
+    if rims is not None and table_height is not None:
+        normals, _ = horizontal_rims(contacts, normals, table_height, rims)
     coeffs = coefficients[inner]
     approaches = orbit_directions(normals, config.orbit_samples, generator=generator)
     logits = orbit_logits(coeffs, approaches)
@@ -675,22 +693,14 @@ class Detector:
     ) -> Detection:
         """Orbit, filters (table, target, collision) and selection for one prepared cloud."""
         t0 = time.perf_counter()
-        cloud, hoods, table = prepared.cloud, prepared.hoods, prepared.table
-        known_height = table.height if table.known else None
-        backoff_height = known_height if config.table_filter else None
-        cand = orbit_candidates(hoods, coefficients, config, table_height=backoff_height)
-        if prepared.target is not None:
-            cand = restrict_to_target(cand, prepared.target)
-        quality_floor = max(config.min_quality, 1e-12)
-        passing = (torch.sigmoid(cand.logits) >= quality_floor) & cand.valid
-        counts = {"target": cand.counts["table"], **cand.counts, "quality": int(passing.sum())}
-        cand, collisions = cloud_collision_filter(cand, cloud.points, config, table_height=known_height)
-        counts["collision"] = int(((torch.sigmoid(cand.logits) >= quality_floor) & cand.valid).sum())
-        grasps, best_prob, selected = select_grasps(cand, config)
-        grasps.object_widths = object_widths(
-            grasps.positions, grasps.rotations, cloud.points, config.gripper, table_height=known_height
-        )
-        funnel = Funnel(input_points=cloud.stats.input, points=int(cloud.points.shape[0]), **counts, **selected)
+        cloud, table = prepared.cloud, prepared.table
+        rims = config.rim_normals
+        first = None if rims is not None and rims.fallback else rims
+        cand, grasps, best_prob, funnel, collisions = self._decode(prepared, coefficients, config, first)
+        rim_fallback = (rims is not None and rims.fallback and len(grasps) == 0 and table.known
+                        and config.table_filter)
+        if rim_fallback:  # the same network output, the rims' orbits decoded with horizontal normals
+            cand, grasps, best_prob, funnel, collisions = self._decode(prepared, coefficients, config, rims)
         m = cloud.points.shape[0]
         point_quality = np.full(m, np.nan)
         np.fmax.at(point_quality, cand.scene_index.numpy(), best_prob.double().numpy())
@@ -714,7 +724,31 @@ class Detector:
             target=prepared.target,
             collisions=collisions,
             funnel=funnel,
+            rim_fallback=rim_fallback,
         )
+
+    def _decode(
+        self, prepared: Prepared, coefficients: Tensor, config: DetectionConfig, rims: RimNormals | None
+    ) -> tuple[Candidates, Grasps, Tensor, Funnel, int]:
+        """Orbit, filters and selection: ``(candidates, grasps, best probability per
+        candidate point, funnel, collisions)``."""
+        cloud, hoods, table = prepared.cloud, prepared.hoods, prepared.table
+        known_height = table.height if table.known else None
+        backoff_height = known_height if config.table_filter else None
+        cand = orbit_candidates(hoods, coefficients, config, table_height=backoff_height, rims=rims)
+        if prepared.target is not None:
+            cand = restrict_to_target(cand, prepared.target)
+        quality_floor = max(config.min_quality, 1e-12)
+        passing = (torch.sigmoid(cand.logits) >= quality_floor) & cand.valid
+        counts = {"target": cand.counts["table"], **cand.counts, "quality": int(passing.sum())}
+        cand, collisions = cloud_collision_filter(cand, cloud.points, config, table_height=known_height)
+        counts["collision"] = int(((torch.sigmoid(cand.logits) >= quality_floor) & cand.valid).sum())
+        grasps, best_prob, selected = select_grasps(cand, config)
+        grasps.object_widths = object_widths(
+            grasps.positions, grasps.rotations, cloud.points, config.gripper, table_height=known_height
+        )
+        funnel = Funnel(input_points=cloud.stats.input, points=int(cloud.points.shape[0]), **counts, **selected)
+        return cand, grasps, best_prob, funnel, collisions
 
     def detect(
         self,

@@ -12,7 +12,9 @@ the band's points for tilt, and reports the median height of the band.
 
 :func:`level_normals_near_table` (:class:`TableNormals`, off by default) corrects the
 normals of the points just above a known table, whose PCA neighbourhoods take in table
-points and tilt them towards vertical.
+points and tilt them towards vertical. :func:`horizontal_rims` (:class:`RimNormals`,
+off by default) decodes the grasps of the rims of flat objects, whose normals still
+lean up after that, with horizontal normals.
 """
 
 from __future__ import annotations
@@ -22,10 +24,21 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+import torch
+from torch import Tensor
 
 from .errors import InvalidInputError
 
-__all__ = ["TableEstimate", "TableFitConfig", "TableNormals", "fit_table", "level_normals_near_table", "resolve_table"]
+__all__ = [
+    "RimNormals",
+    "TableEstimate",
+    "TableFitConfig",
+    "TableNormals",
+    "fit_table",
+    "horizontal_rims",
+    "level_normals_near_table",
+    "resolve_table",
+]
 
 TableSource = Literal["given", "fit", "lowest"]
 
@@ -128,6 +141,62 @@ def level_normals_near_table(
     n[rows, :2] *= (np.sqrt(1.0 - z * z) / xy[rows])[:, None]
     n[rows, 2] = z
     return n.astype(np.float32)
+
+
+@dataclass(frozen=True)
+class RimNormals:
+    """Which contacts :func:`horizontal_rims` decodes with a horizontal normal, and when.
+
+    The side of an object 1-2 cm tall has no point whose 4 cm PCA neighbourhood is not
+    mostly top face and table, so even levelled (:class:`TableNormals`) its normals lean
+    up, and a finger pair closing along one puts a fingertip into the table. Only the
+    orbit is decoded with the horizontal normal: the network's input, and with it every
+    other grasp, is unchanged.
+
+    Attributes:
+        below: a contact whose normal has ``|z| < below`` is a rim; top faces (``|z|``
+            near 1) are not.
+        low, high: the band, metres above the table: ``low < z - table < high``
+            (1 to 15 mm, the band of :class:`TableNormals`).
+        fallback: decode the rims so only where the plain decoding leaves no grasp
+            (the default); ``False``: always.
+    """
+
+    below: float = 0.5
+    low: float = 0.001
+    high: float = 0.015
+    fallback: bool = True
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.below < 1.0:
+            raise InvalidInputError(f"rim_normals.below must lie in (0, 1), got {self.below}", field="rim_normals")
+        if not (math.isfinite(self.low) and math.isfinite(self.high) and 0.0 <= self.low < self.high):
+            raise InvalidInputError(
+                f"the rim band needs 0 <= low < high, got low={self.low}, high={self.high}", field="rim_normals"
+            )
+
+
+def horizontal_rims(
+    contacts: Tensor, normals: Tensor, table_height: float, config: RimNormals = RimNormals()
+) -> tuple[Tensor, Tensor]:
+    """Normals for decoding, with the rims' made horizontal.
+
+    Args:
+        contacts: ``(P, 3)`` z-up points, metres; normals: ``(P, 3)`` unit.
+        table_height: z of a known table, metres.
+
+    Returns:
+        ``(normals (P, 3), rim (P,) bool)``: a new tensor in which each rim's normal
+        (:class:`RimNormals`; with a horizontal part of at least 1e-6) is its horizontal
+        part made unit, and which rows those are.
+    """
+    height = contacts[:, 2] - table_height
+    xy = torch.linalg.vector_norm(normals[:, :2], dim=1)
+    rim = (height > config.low) & (height < config.high) & (normals[:, 2].abs() < config.below) & (xy >= 1e-6)
+    flat = normals.clone()
+    flat[:, 2] = 0.0
+    flat[:, :2] /= xy.clamp_min(1e-6)[:, None]
+    return torch.where(rim[:, None], flat, normals), rim
 
 
 @dataclass(frozen=True)

@@ -280,7 +280,7 @@ class HttpPlanner:
         unsupported = [
             name
             for name in ("min_angle_to_up_deg", "max_approach_angle_deg", "nms_translation",
-                         "nms_rotation_deg", "table_normals")
+                         "nms_rotation_deg", "table_normals", "rim_normals")
             if getattr(self.config, name) != getattr(default, name)
         ]
         collision = self.config.collision

@@ -237,3 +237,79 @@ def test_table_normals_change_only_the_band_above_a_known_table(detector, scene)
         table_normals=TableNormals()), num_centers=5)
     assert unknown.table.source == "lowest"
     np.testing.assert_array_equal(unknown.cloud.normals, cloud.normals)
+
+
+def _flat_box_cloud(lean: float = 0.45) -> tuple[np.ndarray, np.ndarray]:
+    """A table (z = 0.05) with a 4 x 4 x 1.2 cm box on it, 2 mm spacing, and normals as a
+    PCA of such a cloud gives them: the sides' lean up by ``lean`` (their z)."""
+    table, top = 0.05, 0.062
+    g = np.arange(0.0, 0.3001, 0.002)
+    tx, ty = np.meshgrid(g, g, indexing="ij")
+    plane = np.column_stack([tx.ravel(), ty.ravel(), np.full(tx.size, table)])
+    plane = plane[(np.abs(plane[:, 0] - 0.15) > 0.021) | (np.abs(plane[:, 1] - 0.15) > 0.021)]
+    s = np.arange(-0.02, 0.0201, 0.002)
+    bx, by = np.meshgrid(s, s, indexing="ij")
+    lid = np.column_stack([bx.ravel() + 0.15, by.ravel() + 0.15, np.full(bx.size, top)])
+    sides, side_normals = [], []
+    for z in np.arange(table + 0.002, top - 0.0005, 0.002):
+        for axis, sign in itertools.product((0, 1), (-1.0, 1.0)):
+            p = np.column_stack([s + 0.15, s + 0.15, np.full(s.size, z)])
+            p[:, axis] = 0.15 + sign * 0.02
+            n = np.zeros((s.size, 3))
+            n[:, axis], n[:, 2] = sign * np.sqrt(1 - lean**2), lean
+            sides.append(p), side_normals.append(n)
+    points = np.concatenate([plane, lid, *sides])
+    normals = np.concatenate([np.tile([0.0, 0.0, 1.0], (len(plane) + len(lid), 1)), *side_normals])
+    return points.astype(np.float32), normals.astype(np.float32)
+
+
+def test_rim_fallback_decodes_a_flat_objects_rims_only_where_nothing_else_is_left(detector, scene):
+    from orbitgrasp.model.table import RimNormals
+
+    points, normals = _flat_box_cloud()
+    plain_config = DetectionConfig(table_height=0.05, table_normals=None, collision=None)
+    plain = detector.detect(points, normals=normals, config=plain_config, num_centers=8)
+    assert len(plain.grasps) == 0 and not plain.rim_fallback  # the leaning sides' orbits miss straight down
+    rims = detector.detect(points, normals=normals, num_centers=8,
+                           config=DetectionConfig(table_height=0.05, table_normals=None, collision=None,
+                                                  rim_normals=RimNormals()))
+    assert rims.rim_fallback and len(rims.grasps) > 0 and rims.funnel.returned == len(rims.grasps)
+    g = rims.grasps
+    np.testing.assert_allclose(g.normals[:, 2], 0.0, atol=1e-6)  # decoded with horizontal normals
+    assert ((g.contacts[:, 2] > 0.051) & (g.contacts[:, 2] < 0.065)).all()
+    np.testing.assert_allclose(g.rotations[:, :, 1], g.normals, atol=1e-5)  # closing along them
+    assert (g.rotations[:, 2, 2] < -0.9).all()  # the stand-in's straight-down approaches
+    np.testing.assert_array_equal(rims.normals, plain.normals)  # the cloud (the network's input) is as it was
+    # where the plain decoding finds grasps, the fallback changes nothing
+    config = DetectionConfig(table_height=scene.table_height, min_quality=0.5)
+    base = detector.detect(scene.points, camera_position=scene.camera_position, config=config, num_centers=5)
+    same = detector.detect(scene.points, camera_position=scene.camera_position, num_centers=5,
+                           config=DetectionConfig(table_height=scene.table_height, rim_normals=RimNormals()))
+    assert len(base.grasps) > 0 and not same.rim_fallback
+    np.testing.assert_array_equal(same.grasps.positions, base.grasps.positions)
+    assert same.funnel == base.funnel
+    # always: the rims are decoded so in the first pass
+    always = detector.detect(points, normals=normals, num_centers=8,
+                             config=DetectionConfig(table_height=0.05, table_normals=None, collision=None,
+                                                    rim_normals=RimNormals(fallback=False)))
+    assert not always.rim_fallback
+    np.testing.assert_array_equal(always.grasps.positions, rims.grasps.positions)
+
+
+def test_horizontal_rims_keep_top_faces_and_points_outside_the_band():
+    from orbitgrasp.model.errors import InvalidInputError
+    from orbitgrasp.model.table import RimNormals, horizontal_rims
+
+    table = 0.05
+    contacts = torch.tensor([[0, 0, table + 0.008], [0, 0, table + 0.010], [0, 0, table + 0.030],
+                             [0, 0, table + 0.0005], [0, 0, table + 0.005]], dtype=torch.float64)
+    normals = torch.tensor([[0.0, -0.8, 0.6], [0.1, 0.0, 0.995], [0.8, 0.0, 0.6], [0.8, 0.0, 0.6],
+                            [0.0, 0.0, -1.0]], dtype=torch.float64)
+    out, rim = horizontal_rims(contacts, normals, table, RimNormals(below=0.7))
+    assert rim.tolist() == [True, False, False, False, False]
+    torch.testing.assert_close(out[0], torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64))
+    torch.testing.assert_close(out[1:], normals[1:])  # a top face, above and below the band, no horizontal part
+    assert not horizontal_rims(contacts, normals, table, RimNormals(below=0.5))[1].any()
+    for bad in ({"below": 0.0}, {"below": 1.0}, {"low": 0.02, "high": 0.01}):
+        with pytest.raises(InvalidInputError, match="rim"):
+            RimNormals(**bad)

@@ -158,6 +158,16 @@ def test_silu_variant_error_is_small_but_not_exact():
     assert err > 1e-10  # aliasing of SiLU on a finite grid
 
 
+def test_the_comparison_presets_differ_from_the_default_in_one_field():
+    base = dataclasses.asdict(PRESETS["cpu-l2m2"])
+    for name, changed in (("cpu-l2m2-silu", {"activation": "silu"}), ("cpu-l2m2-ref", {"skip_merge": "scaled_sum"})):
+        other = dataclasses.asdict(PRESETS[name])
+        assert {k: v for k, v in other.items() if base[k] != v} == changed
+    net = _net(PRESETS["cpu-l2m2-silu"])
+    p, n, _ = _inputs(points=30)
+    assert_equivariant(_model_fn(net), [(p, POINTS), (n, VECTORS)], sh_rep(2), trials=1, tolerance=1e-2)
+
+
 def test_bf16_edges_error_is_bounded():
     net = _net(SMALL, torch.float32).set_edge_dtype(torch.bfloat16)
     p, n, _ = _inputs()

@@ -118,6 +118,27 @@ def test_cli_detection_options_reach_the_model_planner(tmp_path: Path, capsys) -
     assert rows and all(float(r["quality"]) >= 0.6 for r in rows if r["outcome"] != "no_grasp")
 
 
+def test_cli_rim_normals_reach_the_model_planner_only(capsys) -> None:
+    from orbitgrasp.model.table import RimNormals
+    from orbitgrasp.simulator.cli import _planner_options, benchmark_parser
+    from orbitgrasp.simulator.planners import make_planner
+
+    parser = benchmark_parser()
+    assert "config" not in _planner_options(parser.parse_args([]), parser)  # off by default
+    options = _planner_options(parser.parse_args(["--rim-normals", "fallback"]), parser)
+    assert options["config"].rim_normals == RimNormals()
+    options = _planner_options(parser.parse_args(["--rim-normals", "always", "--rim-below", "0.3"]), parser)
+    assert options["config"].rim_normals == RimNormals(below=0.3, fallback=False)
+    for argv in (["--planner", "baseline", "--rim-normals", "fallback"], ["--rim-below", "0.3"],
+                 ["--planner", "http://127.0.0.1:9", "--rim-normals", "fallback"]):
+        args = parser.parse_args(argv)
+        with pytest.raises((SystemExit, ValueError)):  # a usage error, or the service planner's refusal
+            make_planner(args.planner, **_planner_options(args, parser))
+    with pytest.raises(SystemExit) as exit_info:
+        benchmark_main(["--scene", "packed", "--rounds", "1", "--rim-normals", "always", "--rim-below", "1.5",
+                        "--no-progress"])
+    assert exit_info.value.code == 2 and "rim_normals.below" in capsys.readouterr().err
+
 
 def test_cli_neighbourhood_options_reach_the_model_planner_only() -> None:
     from orbitgrasp.model.cloud import NeighbourhoodConfig
