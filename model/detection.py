@@ -51,9 +51,9 @@ from .orbit import (
 from .parallel import forward_in_groups
 from .so3 import matrix_to_quaternion
 from .table import (
+    RimNormals,
     TableEstimate,
     TableFitConfig,
-    RimNormals,
     TableNormals,
     horizontal_rims,
     level_normals_near_table,
