@@ -129,8 +129,10 @@ class DetectionConfig:
         rim_normals: where the table is known and filtered against, decode the orbits of
             the rims of flat objects with horizontal normals
             (:func:`orbitgrasp.model.table.horizontal_rims`; by default only when the
-            plain decoding leaves no grasp, reusing the network's output); ``None``
-            (the default): never.
+            plain decoding leaves no grasp, reusing the network's output: on the
+            validation split it changed only the 3 of 50 pile rounds that ended so, and
+            each then cleared its flat last object, README "Near the table"); ``None``:
+            never.
     """
 
     orbit_samples: int = 36
@@ -147,7 +149,7 @@ class DetectionConfig:
     table_fit: TableFitConfig | None = None
     collision: CollisionConfig | None = field(default_factory=CollisionConfig)
     table_normals: TableNormals | None = field(default_factory=TableNormals)
-    rim_normals: RimNormals | None = None
+    rim_normals: RimNormals | None = field(default_factory=RimNormals)
 
     def __post_init__(self) -> None:
         if self.orbit_samples < 1:

@@ -12,8 +12,8 @@ the band's points for tilt, and reports the median height of the band.
 
 :func:`level_normals_near_table` (:class:`TableNormals`, off by default) corrects the
 normals of the points just above a known table, whose PCA neighbourhoods take in table
-points and tilt them towards vertical. :func:`horizontal_rims` (:class:`RimNormals`,
-off by default) decodes the grasps of the rims of flat objects, whose normals still
+points and tilt them towards vertical. :func:`horizontal_rims` (:class:`RimNormals`)
+decodes the grasps of the rims of flat objects, whose normals still
 lean up after that, with horizontal normals.
 """
 

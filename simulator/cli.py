@@ -85,11 +85,11 @@ def benchmark_parser() -> argparse.ArgumentParser:
     d.add_argument("--table-normals", action=argparse.BooleanOptionalAction, default=None,
                    help="level the normals 1-15 mm above the table before the neighbourhoods are built "
                    "(the detector's default; --no-table-normals: normals as estimated)")
-    d.add_argument("--rim-normals", choices=["fallback", "always"], default=None,
+    d.add_argument("--rim-normals", choices=["fallback", "always", "off"], default=None,
                    help="decode the rims of flat objects (1-15 mm above the table, normal |z| below --rim-below) "
-                   "with horizontal normals: where nothing else is left, or always (default: never)")
+                   "with horizontal normals: where nothing else is left (the default), always, or never")
     d.add_argument("--rim-below", type=float, default=None, metavar="Z",
-                   help="with --rim-normals, the largest |z| of a rim's normal (default 0.5)")
+                   help="the largest |z| of a rim's normal (default 0.5)")
     d.add_argument("--min-center-height", type=float, default=None,
                    help="neighbourhood centres among points this far above the table, metres (default 0.005)")
     d.add_argument("--fewer-centers", action=argparse.BooleanOptionalAction, default=None,
@@ -125,12 +125,14 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
         changes["rank_by"] = args.rank_by
     if args.table_normals is not None:
         changes["table_normals"] = TableNormals() if args.table_normals else None
-    if args.rim_below is not None and args.rim_normals is None:
-        parser.error("--rim-below needs --rim-normals")
-    if args.rim_normals is not None:
+    if args.rim_below is not None and args.rim_normals == "off":
+        parser.error("--rim-below needs the rim normals")
+    if args.rim_normals == "off":
+        changes["rim_normals"] = None
+    elif args.rim_normals is not None or args.rim_below is not None:
         below = {} if args.rim_below is None else {"below": args.rim_below}
         # a bad value: benchmark_main's usage error
-        changes["rim_normals"] = RimNormals(fallback=args.rim_normals == "fallback", **below)
+        changes["rim_normals"] = RimNormals(fallback=args.rim_normals != "always", **below)
     collision = {name: getattr(args, name) for name in ("approach_clearance", "max_checks_total")
                  if getattr(args, name) is not None}
     if args.no_collision_check:

@@ -267,7 +267,8 @@ def test_rim_fallback_decodes_a_flat_objects_rims_only_where_nothing_else_is_lef
     from orbitgrasp.model.table import RimNormals
 
     points, normals = _flat_box_cloud()
-    plain_config = DetectionConfig(table_height=0.05, table_normals=None, collision=None)
+    assert DetectionConfig().rim_normals == RimNormals()  # the default
+    plain_config = DetectionConfig(table_height=0.05, table_normals=None, collision=None, rim_normals=None)
     plain = detector.detect(points, normals=normals, config=plain_config, num_centers=8)
     assert len(plain.grasps) == 0 and not plain.rim_fallback  # the leaning sides' orbits miss straight down
     rims = detector.detect(points, normals=normals, num_centers=8,
@@ -281,7 +282,7 @@ def test_rim_fallback_decodes_a_flat_objects_rims_only_where_nothing_else_is_lef
     assert (g.rotations[:, 2, 2] < -0.9).all()  # the stand-in's straight-down approaches
     np.testing.assert_array_equal(rims.normals, plain.normals)  # the cloud (the network's input) is as it was
     # where the plain decoding finds grasps, the fallback changes nothing
-    config = DetectionConfig(table_height=scene.table_height, min_quality=0.5)
+    config = DetectionConfig(table_height=scene.table_height, rim_normals=None)
     base = detector.detect(scene.points, camera_position=scene.camera_position, config=config, num_centers=5)
     same = detector.detect(scene.points, camera_position=scene.camera_position, num_centers=5,
                            config=DetectionConfig(table_height=scene.table_height, rim_normals=RimNormals()))

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from orbitgrasp.model.collision import CollisionConfig
+from orbitgrasp.model.detection import DetectionConfig
 from orbitgrasp.simulator.baseline import BaselineConfig
 from orbitgrasp.simulator.benchmark import (
     AttemptRecord,
@@ -124,13 +125,16 @@ def test_cli_rim_normals_reach_the_model_planner_only(capsys) -> None:
     from orbitgrasp.simulator.planners import make_planner
 
     parser = benchmark_parser()
-    assert "config" not in _planner_options(parser.parse_args([]), parser)  # off by default
-    options = _planner_options(parser.parse_args(["--rim-normals", "fallback"]), parser)
-    assert options["config"].rim_normals == RimNormals()
+    assert "config" not in _planner_options(parser.parse_args([]), parser)  # the detector's default
+    assert DetectionConfig().rim_normals == RimNormals()  # where nothing else is left
+    options = _planner_options(parser.parse_args(["--rim-normals", "off"]), parser)
+    assert options["config"].rim_normals is None
     options = _planner_options(parser.parse_args(["--rim-normals", "always", "--rim-below", "0.3"]), parser)
     assert options["config"].rim_normals == RimNormals(below=0.3, fallback=False)
-    for argv in (["--planner", "baseline", "--rim-normals", "fallback"], ["--rim-below", "0.3"],
-                 ["--planner", "http://127.0.0.1:9", "--rim-normals", "fallback"]):
+    options = _planner_options(parser.parse_args(["--rim-below", "0.3"]), parser)
+    assert options["config"].rim_normals == RimNormals(below=0.3)
+    for argv in (["--planner", "baseline", "--rim-normals", "always"], ["--rim-normals", "off", "--rim-below", "0.3"],
+                 ["--planner", "http://127.0.0.1:9", "--rim-normals", "off"]):
         args = parser.parse_args(argv)
         with pytest.raises((SystemExit, ValueError)):  # a usage error, or the service planner's refusal
             make_planner(args.planner, **_planner_options(args, parser))
