@@ -366,3 +366,28 @@ def test_searches_break_exact_ties_by_at_most_a_nanometre():
     assert len(np.unique(a, axis=0)) == len(a)
     cloud = preprocess(np.zeros((20000, 3), np.float32))  # all one point: one voxel
     assert cloud.points.shape == (1, 3) and np.allclose(cloud.points, 0.0, atol=1e-6)
+
+
+def test_knn_table_is_the_brute_force_one_before_and_after_a_filter():
+    """The one k-NN table of :func:`preprocess` (a sliding-midpoint k-d tree, then
+    ``subset`` after each filter) holds exactly the brute-force neighbours, in order."""
+    from orbitgrasp.model.cloud._preprocess import _Knn
+
+    scene = synthetic_depth_scene(seed=4)
+    pts = scene.points[np.random.default_rng(0).permutation(len(scene.points))[:1500]]
+    k = 12
+
+    def brute(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # s: the tie-broken coordinates searched
+        d = np.linalg.norm(s[:, None] - s[None], axis=-1)
+        idx = np.argsort(d, axis=1, kind="stable")[:, :k]
+        return np.take_along_axis(d, idx, axis=1), idx
+
+    knn = _Knn(pts, k)
+    d, i = brute(knn.search)
+    np.testing.assert_array_equal(knn.index, i)
+    np.testing.assert_allclose(knn.dist, d, rtol=0, atol=1e-15)
+    keep = np.random.default_rng(1).random(len(pts)) > 0.2
+    sub = knn.subset(keep)
+    d, i = brute(knn.search[keep])  # a filtered cloud keeps its points' coordinates
+    np.testing.assert_array_equal(sub.index, i)
+    np.testing.assert_allclose(sub.dist, d, rtol=0, atol=1e-15)
