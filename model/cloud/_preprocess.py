@@ -262,9 +262,8 @@ _TIE_BREAK = 1e-9
 def _tree(search: np.ndarray) -> cKDTree:
     """The k-d tree of the k-nearest-neighbour searches, split by the sliding-midpoint rule.
 
-    The same neighbours as scipy's default median split (the search is exact), but on a
-    camera cloud the median tree's k = 31 queries took about twice as long: 264k points of
-    a whole 640 x 480 frame, 0.74 s against 1.13-1.40 s (Intel Xeon, 2 threads).
+    The same neighbours as scipy's default median split (the search is exact), and on a
+    camera cloud the queries are faster (README, "Benchmarks": the full-frame figures).
     """
     return cKDTree(search, balanced_tree=False)
 
