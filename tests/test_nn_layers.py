@@ -493,3 +493,41 @@ def test_grid_blocks_fit_the_cache_on_cpu_and_are_whole_elsewhere() -> None:
     assert grid_block_rows(35, 64, torch.empty(0, dtype=torch.bfloat16)) == GRID_BLOCK_BYTES // (35 * 64 * 2)
     assert grid_block_rows(10**7, 10**3, torch.empty(0)) == 1
     assert grid_block_rows(35, 64, torch.empty(0, device="meta")) >= 2**40
+
+
+def test_compact_radial_weights_match_the_expanded_ones_with_exact_gradients() -> None:
+    """A :class:`RadialLayer` gives one weight row per ``(|m|, l)``, shared by ``+m`` and
+    ``-m``: the convolution with it equals the one with those rows expanded onto the kept
+    layout (``EdgeLayout.radial_rows``), with and without gradients, and its hand-written
+    backward pass passes gradcheck in float64."""
+    from orbitgrasp.model.nn._so2_conv import RadialLayer
+
+    torch.manual_seed(4)
+    conv = SO2Convolution(2, 2, 3, 2, extra_m0_channels=2).double()
+    lay = conv.layout
+    e, h, c = 5, 4, 3
+    f64 = torch.float64
+    x = torch.randn(e, lay.num_kept, c, dtype=f64, requires_grad=True)
+    hidden = torch.randn(e, h, dtype=f64, requires_grad=True)
+    weight = torch.randn(lay.radial_size * c, h, dtype=f64, requires_grad=True)
+    bias = torch.randn(lay.radial_size * c, dtype=f64, requires_grad=True)
+
+    def expanded(a, hd, w, b):
+        full = (hd @ w.T + b).view(e, lay.radial_size, c)[:, list(lay.radial_rows)]
+        return conv(a, full)
+
+    def compact(a, hd, w, b):
+        return conv(a, RadialLayer(hd, w, b))
+
+    args = (x, hidden, weight, bias)
+    for got, want in zip(compact(*args), expanded(*args)):
+        torch.testing.assert_close(got, want)
+    with torch.no_grad():
+        y_ng, extra_ng = compact(x.clone(), hidden, weight, bias)
+    y, extra = compact(*args)
+    torch.testing.assert_close(y, y_ng)
+    torch.testing.assert_close(extra, extra_ng)
+    assert torch.autograd.gradcheck(lambda *a: compact(*a[:4]), (*args, *conv.parameters()))
+    # +m and -m rows share their weights: the expanded map repeats each compact row
+    assert sorted(set(lay.radial_rows)) == list(range(lay.radial_size))
+    assert len(lay.radial_rows) == lay.num_kept

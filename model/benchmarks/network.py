@@ -234,9 +234,10 @@ def so2_component(preset: str, points: int, *, device: str, dtype: str, repeat: 
         full = wigner_D(edge_frames(edges.vectors), cfg.lmax).to(cd)
         conv = att.conv1
         kept = torch.tensor(lay.kept_index, device=dev)
+        rows = torch.tensor(lay.radial_rows, device=dev)
         rad_full = att._radial_weights(att.rbf(edges.length).to(cd), prep).values().view(
-            -1, lay.num_kept, 2 * cfg.sphere_channels
-        )
+            -1, lay.radial_size, 2 * cfg.sphere_channels
+        )[:, rows]
         w0 = conv.weight_m0.to(cd)
         wr = [w.to(cd) for w in conv.weight_real]
         wi = [w.to(cd) for w in conv.weight_imag]

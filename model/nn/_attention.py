@@ -98,13 +98,6 @@ class EquivariantGraphAttention(nn.Module):
         )
         self.proj = SO3Linear(lmax, num_heads * value_channels, out_channels)
         self.proj_dropout = EquivariantDropout(projection_dropout)
-        # Column map of the radial MLP's last layer onto the kept layout: +m and -m share weights.
-        radial_pos = []
-        for l, m in zip(self.layout.kept_l, self.layout.kept_m):
-            am = abs(m)
-            radial_pos.append(sum(self.layout.degrees(k) for k in range(am)) + (l - am))
-        cols = torch.tensor(radial_pos)[:, None] * c_in + torch.arange(c_in)[None, :]
-        self.register_buffer("radial_columns", cols.flatten(), persistent=False)
         #: dtype of the per-edge computation (``None``: the input's). ``torch.bfloat16`` runs the
         #: edge matmuls on AMX; softmax and the sum over edges stay in the input dtype.
         self.edge_dtype: torch.dtype | None = None
@@ -125,11 +118,8 @@ class EquivariantGraphAttention(nn.Module):
             "n1": (net[1].weight.to(dtype), net[1].bias.to(dtype)),
             "l2": (net[3].weight.to(dtype), net[3].bias.to(dtype)),
             "n2": (net[4].weight.to(dtype), net[4].bias.to(dtype)),
-            # last radial layer with columns repeated onto the kept layout (+m, -m share)
-            "l3": (
-                last.weight.index_select(0, self.radial_columns).to(dtype),
-                last.bias.index_select(0, self.radial_columns).to(dtype),
-            ),
+            # last radial layer: compact weights, one row per (|m|, l), shared by +m and -m
+            "l3": (last.weight.to(dtype), last.bias.to(dtype)),
             "w1": self.conv1.fused_weights(dtype),
             "w2": self.conv2.fused_weights(dtype),
             "alpha_norm": (self.alpha_norm.weight.to(dtype), self.alpha_norm.bias.to(dtype)),
@@ -138,8 +128,9 @@ class EquivariantGraphAttention(nn.Module):
         }
 
     def _radial_weights(self, rbf: Tensor, prep: dict) -> RadialLayer:
-        """The radial MLP up to its last layer, which ``conv1`` applies (``(E, kept * 2C)``
-        weights that, with gradients, are recomputed rather than stored)."""
+        """The radial MLP up to its last layer, which ``conv1`` applies (compact
+        ``(E, radial_size * 2C)`` weights that, with gradients, are recomputed rather than
+        stored)."""
         h = F.linear(rbf, *prep["l1"])
         h = F.silu(F.layer_norm(h, (h.shape[-1],), *prep["n1"], eps=self.radial.net[1].eps))
         h = F.linear(h, *prep["l2"])

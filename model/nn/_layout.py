@@ -69,6 +69,16 @@ class EdgeLayout:
         return sum(self.degrees(m) for m in range(self.mmax + 1))
 
     @cached_property
+    def radial_rows(self) -> tuple[int, ...]:
+        """Row of each kept coefficient in a radial weight shared by ``+m`` and ``-m``
+        (``radial_size`` rows, m-major: ``[m=0: l=0..L] [m=1: l=1..L] ...``)."""
+        rows = []
+        for l, m in zip(self.kept_l, self.kept_m):
+            am = abs(m)
+            rows.append(sum(self.degrees(k) for k in range(am)) + (l - am))
+        return tuple(rows)
+
+    @cached_property
     def kept_index(self) -> tuple[int, ...]:
         """Flat l-major index (see :mod:`orbitgrasp.model.so3`) of each kept coefficient."""
         idx = [sh_index(l, 0) for l in range(self.lmax + 1)]

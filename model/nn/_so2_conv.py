@@ -12,9 +12,10 @@ times ``e^{i m a}``. The most general linear map that commutes with this is, per
 
 Each ``m`` is one dense matmul over a contiguous slice (``x[:, a:b].reshape(E, -1)`` is a
 strided view, no copy); the ``2 x 2`` real block form fuses the four real products into
-one call. Optional per-edge radial weights ``(E, kept, C_in)`` (equal for ``+m`` and ``-m``,
-see :class:`EdgeRotation`) multiply ``x`` first. Output: ``(E, kept, C_out)`` and the extra
-``m = 0`` invariants ``(E, extra)``.
+one call. Optional per-edge radial weights multiply ``x`` first: ``(E, kept, C_in)``, or
+from a :class:`RadialLayer` in the compact form ``(E, radial_size, C_in)`` that ``+m`` and
+``-m`` share (:attr:`EdgeLayout.radial_rows`), broadcast over the pair. Output:
+``(E, kept, C_out)`` and the extra ``m = 0`` invariants ``(E, extra)``.
 
 Cost per edge: ``2 (L+1) C_in ((L+1) C_out + extra) + sum_{m>0} 8 (L+1-m)^2 C_in C_out``
 FLOPs, against ``2 kept^2 C_in C_out`` for a dense map on the kept coefficients.
@@ -30,27 +31,67 @@ from torch import Tensor, nn
 
 from ._layout import EdgeLayout
 
-__all__ = ["RadialLayer", "SO2Convolution"]
+__all__ = ["RadialLayer", "SO2Convolution", "times_compact_radial"]
 
 
 class RadialLayer(NamedTuple):
     """The last linear layer of a radial MLP, applied inside :class:`SO2Convolution`:
-    ``radial = hidden @ weight.T + bias``, viewed as ``(E, kept, C_in)``. With gradients only
-    ``hidden`` ``(E, H)`` is kept, not the ``(E, kept * C_in)`` radial weights."""
+    ``radial = hidden @ weight.T + bias``, the compact radial weights viewed as
+    ``(E, radial_size, C_in)`` (one row per ``(|m|, l)``, shared by ``+m`` and ``-m``; a
+    third fewer than the kept coefficients at ``lmax = mmax = 2``). With gradients only
+    ``hidden`` ``(E, H)`` is kept, not the radial weights."""
 
     hidden: Tensor
     weight: Tensor
     bias: Tensor
 
     def values(self) -> Tensor:
-        """The radial weights, flat: ``(E, kept * C_in)``."""
+        """The compact radial weights, flat: ``(E, radial_size * C_in)``."""
         return torch.addmm(self.bias, self.hidden, self.weight.transpose(0, 1))
 
 
+def _shared_blocks(layout: EdgeLayout):
+    """``(a, b, r, n)`` per order ``m``: kept rows ``a:b`` (``+m`` then ``-m``, ``n`` each;
+    ``n = b - a`` for ``m = 0``) and their shared compact rows ``r:r + n``."""
+    offs, r = layout.block_offsets, 0
+    for m in range(layout.mmax + 1):
+        n = layout.degrees(m)
+        yield offs[m], offs[m + 1], r, n
+        r += n
+
+
+def times_compact_radial(x: Tensor, radial: Tensor, layout: EdgeLayout, *, inplace: bool = False) -> Tensor:
+    """``x * radial`` for ``x`` ``(E, kept, C)`` and compact ``radial`` ``(E, radial_size * C)``
+    (or ``(E, radial_size, C)``), each compact row applied to its ``+m`` and ``-m`` rows;
+    into ``x`` with ``inplace``."""
+    e, c = x.shape[0], x.shape[-1]
+    r = radial.view(e, -1, c)
+    out = x if inplace else torch.empty_like(x)
+    for a, b, ra, n in _shared_blocks(layout):
+        pairs = (b - a) // n
+        torch.mul(
+            x[:, a:b].view(e, pairs, n, c), r[:, None, ra : ra + n], out=out[:, a:b].view(e, pairs, n, c)
+        )
+    return out
+
+
+def _compact_radial_grad(g: Tensor, x: Tensor, layout: EdgeLayout) -> Tensor:
+    """Gradient of the compact radial weights ``(E, radial_size * C)`` from that of the
+    product ``g`` ``(E, kept, C)``: ``g * x`` summed over each ``(+m, -m)`` pair."""
+    e, c = x.shape[0], x.shape[-1]
+    out = x.new_empty(e, layout.radial_size, c)
+    for a, b, ra, n in _shared_blocks(layout):
+        o = out[:, ra : ra + n]
+        torch.mul(g[:, a : a + n], x[:, a : a + n], out=o)
+        if b - a > n:
+            o.addcmul_(g[:, a + n : b], x[:, a + n : b])
+    return out.view(e, -1)
+
+
 class _SO2Function(torch.autograd.Function):
-    """``SO2Convolution`` of ``x``, of ``x * radial`` or of ``x * layer.values()`` with a
-    hand-written backward pass (which of the three: by the number of radial arguments,
-    0, 1 or 3).
+    """``SO2Convolution`` of ``x``, of ``x * radial`` or of ``x`` times the compact
+    ``layer.values()`` with a hand-written backward pass (which of the three: by the
+    number of radial arguments, 0, 1 or 3).
 
     It keeps ``x`` and ``radial`` (or the radial layer's input) but not their product
     (recomputed in the backward pass: one elementwise pass, against a stored copy of
@@ -64,7 +105,7 @@ class _SO2Function(torch.autograd.Function):
         weights, radial_args = list(rest[:n_weights]), rest[n_weights:]
         ctx.conv, ctx.n_weights, ctx.has_bias = conv, n_weights, bias is not None
         ctx.save_for_backward(x, *weights, *radial_args)
-        return conv._blocks(x * _radial(radial_args, x) if radial_args else x, weights, bias)
+        return conv._blocks(_times_radial(x, radial_args, conv.layout), weights, bias)
 
     @staticmethod
     def backward(ctx, gy: Tensor | None, gextra: Tensor | None):
@@ -73,8 +114,9 @@ class _SO2Function(torch.autograd.Function):
         conv: SO2Convolution = ctx.conv
         e, n0, c_out = x.shape[0], conv.lmax + 1, conv.out_channels
         offs = conv.layout.block_offsets
-        radial = _radial(radial_args, x) if radial_args else None
-        xr = x * radial if radial is not None else x
+        compact = len(radial_args) == 3
+        radial = RadialLayer(*radial_args).values() if compact else radial_args[0] if radial_args else None
+        xr = _times_radial(x, radial_args, conv.layout, radial)
         if gy is None:
             gy = x.new_zeros(e, x.shape[1], c_out)
         g0 = gy[:, :n0].reshape(e, -1)
@@ -90,19 +132,28 @@ class _SO2Function(torch.autograd.Function):
         gbias = g0.sum(0) if ctx.has_bias else None
         if radial is None:
             return None, gxr, gbias, None, *grads
-        g_radial = gxr * x
-        gx = gxr.mul_(radial)
-        if len(radial_args) == 1:  # the radial weights themselves
-            return None, gx, gbias, None, *grads, g_radial
+        if not compact:  # the radial weights themselves
+            g_radial = gxr * x
+            return None, gxr.mul_(radial), gbias, None, *grads, g_radial
+        g_radial = _compact_radial_grad(gxr, x, conv.layout)
+        gx = times_compact_radial(gxr, radial, conv.layout, inplace=True)
         hidden, weight, _ = radial_args  # a RadialLayer
-        g_radial = g_radial.view(e, -1)
         g_hidden = g_radial @ weight
         return None, gx, gbias, None, *grads, g_hidden, g_radial.transpose(0, 1) @ hidden, g_radial.sum(0)
 
 
-def _radial(args: tuple[Tensor, ...], x: Tensor) -> Tensor:
-    """The radial weights ``(E, kept, C_in)`` from ``(radial,)`` or a RadialLayer's fields."""
-    return args[0] if len(args) == 1 else RadialLayer(*args).values().view_as(x)
+def _times_radial(
+    x: Tensor, args: tuple[Tensor, ...], layout: EdgeLayout, radial: Tensor | None = None
+) -> Tensor:
+    """``x`` times the radial weights given as ``()`` (none: ``x`` itself), ``(radial,)``
+    ``(E, kept, C_in)`` or a RadialLayer's fields (compact; ``radial``: its values if
+    already computed). A new tensor unless there are none."""
+    if not args:
+        return x
+    if len(args) == 1:
+        return x * args[0]
+    values = RadialLayer(*args).values() if radial is None else radial
+    return times_compact_radial(x, values, layout)
 
 
 class SO2Convolution(nn.Module):
@@ -163,7 +214,8 @@ class SO2Convolution(nn.Module):
         """``(E, kept, C_in)`` -> ``((E, kept, C_out), (E, extra))``.
 
         ``radial``: per-edge weights ``(E, kept, C_in)`` multiplying ``x`` first, or the
-        :class:`RadialLayer` that makes them (then, with gradients, they are never stored).
+        :class:`RadialLayer` that makes them in the compact form (then, with gradients,
+        they are never stored).
         Without gradients ``x`` is overwritten by the product.
         """
         if weights is None:
@@ -173,8 +225,10 @@ class SO2Convolution(nn.Module):
             args = () if radial is None else tuple(radial) if isinstance(radial, RadialLayer) else (radial,)
             return _SO2Function.apply(self, x, bias, len(weights), *weights, *args)
         if isinstance(radial, RadialLayer):
-            radial = radial.values().view_as(x)
-        return self._blocks(x.mul_(radial) if radial is not None else x, weights, bias)
+            x = times_compact_radial(x, radial.values(), self.layout, inplace=True)
+        elif radial is not None:
+            x = x.mul_(radial)
+        return self._blocks(x, weights, bias)
 
     def _blocks(self, x: Tensor, weights: list[Tensor], bias: Tensor | None) -> tuple[Tensor, Tensor]:
         """The per-order matmuls, each written into its rows of ``y`` (no autograd: its callers
