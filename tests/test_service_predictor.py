@@ -173,7 +173,8 @@ def test_http_and_grpc_requests_share_one_forward(server, clouds):
 
     Both connections are opened before the requests are released together, so they reach
     the predictor within milliseconds; a request the batcher does not yet know about when
-    the other is ready runs alone (by design), so a loaded machine gets three tries.
+    the other is ready runs alone (by design), so a loaded machine gets five tries (three
+    were not always enough on the 2-core AMD EPYC in the full suite).
     """
     url, target = server
     (p0, c0), (p1, c1) = clouds[1], clouds[2]
@@ -195,7 +196,7 @@ def test_http_and_grpc_requests_share_one_forward(server, clouds):
             assert r.status_code == 200, r.text
             return r.json()
 
-        for _ in range(3):
+        for _ in range(5):
             http, rpc = in_parallel(over_http, lambda: stub.Detect(request, timeout=120))
             if http["server_timing"]["batch_requests"] == 2:
                 break

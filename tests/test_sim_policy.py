@@ -53,16 +53,34 @@ def test_reference_packed_prefers_confident_grasps_near_the_top():
         GraspPolicy("greedy")
 
 
+def plan_calls(rows: list[dict]) -> list[int | None]:
+    """The plan call behind each ``grasps.csv`` row, in order: one per view, except the row
+    right after an empty new view (quality 0), which acts on the earlier views and plans
+    nothing (``None``)."""
+    calls, c, after_empty = [], 0, False
+    for r in rows:
+        review = r["outcome"] == "review"
+        if not review and after_empty:
+            calls.append(None)
+        else:
+            calls.append(c)
+            c += 1
+        after_empty = review and float(r["quality"]) == 0.0
+    return calls
+
+
 class Unsure:
-    """The baseline's grasps with every quality set to 0.9 (below the pile policy's 0.95)."""
+    """The baseline's grasps with every quality set to 0.9 (below the pile policy's 0.95).
+    ``found``: per call, whether the baseline found any grasp (a view can see none)."""
 
     def __init__(self):
-        self.inner, self.calls = make_planner("baseline"), 0
+        self.inner, self.calls, self.found = make_planner("baseline"), 0, []
         self.name = "unsure"
 
     def plan(self, points, camera_position, *, table_height):
         self.calls += 1
         result = self.inner.plan(points, camera_position, table_height=table_height)
+        self.found.append(len(result.grasps) > 0)
         result.grasps = replace(result.grasps, qualities=np.full(len(result.grasps), 0.9))
         return result
 
@@ -86,8 +104,12 @@ def test_a_new_view_is_a_review_row_not_an_attempt(tmp_path, monkeypatch):
         elif k != "no_grasp":
             assert i == 2, kinds
             i = 0
-    assert all(float(r["quality"]) == pytest.approx(0.9) for r in rows if r["outcome"] == "review")
-    assert planner.calls == len(rows)  # one plan per view
+    calls = plan_calls(rows)
+    assert planner.calls == sum(c is not None for c in calls)  # one plan per view
+    # a review row carries its view's best quality: 0.9, or 0 where the view found nothing
+    reviews = [(float(r["quality"]), planner.found[c]) for r, c in zip(rows, calls) if r["outcome"] == "review"]
+    assert [q for q, _ in reviews] == pytest.approx([0.9 if found else 0.0 for _, found in reviews])
+    assert any(found for _, found in reviews)
 
 
 class Fading:
@@ -96,6 +118,7 @@ class Fading:
 
     def __init__(self, empty_second: bool = False):
         self.inner, self.calls, self.empty_second = make_planner("baseline"), 0, empty_second
+        self.found: list[bool] = []  # per call: whether the baseline found any grasp
         self.name = "fading"
 
     def plan(self, points, camera_position, *, table_height):
@@ -104,6 +127,7 @@ class Fading:
         view = self.calls % 3
         self.calls += 1
         result = self.inner.plan(points, camera_position, table_height=table_height)
+        self.found.append(len(result.grasps) > 0)
         if self.empty_second and view == 1:
             result.grasps = empty_grasps()
         else:
@@ -129,7 +153,13 @@ def test_the_most_confident_view_is_acted_on_and_an_empty_view_falls_back(tmp_pa
     kinds = [r["outcome"] for r in rows]
     # per executed grasp: two review rows (the 0.9 view, then the 0.8 or the empty one) and the grasp
     assert len(rows) == 3 * len(executed) + kinds.count("no_grasp")
-    reviews = [r for r in rows if r["outcome"] == "review"]
-    second = [float(r["quality"]) for r in reviews[1::2]]
-    assert second == pytest.approx([0.0 if empty_second else 0.8] * len(executed))
+    calls = plan_calls(rows)
+    assert len(planner.found) == sum(c is not None for c in calls)  # one plan per view
+    # the second view: 0.8, or 0 where it is emptied or the baseline saw no grasp there
+    second = [i for i, r in enumerate(rows) if r["outcome"] == "review"][1::2]
+    assert len(second) == len(executed)
+    assert [float(rows[i]["quality"]) for i in second] == pytest.approx(
+        [0.8 if planner.found[calls[i]] and not empty_second else 0.0 for i in second]
+    )
+    assert empty_second or any(planner.found[calls[i]] for i in second)
     assert "no_grasp" not in kinds[:-1]  # an empty new view does not end the round
