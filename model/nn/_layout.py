@@ -69,14 +69,21 @@ class EdgeLayout:
         return sum(self.degrees(m) for m in range(self.mmax + 1))
 
     @cached_property
+    def radial_blocks(self) -> tuple[tuple[int, int, int, int], ...]:
+        """``(a, b, r, n)`` per order ``m``: kept rows ``a:b`` (``+m`` then ``-m``, ``n`` each;
+        ``n = b - a`` for ``m = 0``) and the rows ``r:r + n`` of a radial weight shared by
+        ``+m`` and ``-m`` (``radial_size`` rows, m-major: ``[m=0: l=0..L] [m=1: l=1..L] ...``)."""
+        offs, r, out = self.block_offsets, 0, []
+        for m in range(self.mmax + 1):
+            n = self.degrees(m)
+            out.append((offs[m], offs[m + 1], r, n))
+            r += n
+        return tuple(out)
+
+    @cached_property
     def radial_rows(self) -> tuple[int, ...]:
-        """Row of each kept coefficient in a radial weight shared by ``+m`` and ``-m``
-        (``radial_size`` rows, m-major: ``[m=0: l=0..L] [m=1: l=1..L] ...``)."""
-        rows = []
-        for l, m in zip(self.kept_l, self.kept_m):
-            am = abs(m)
-            rows.append(sum(self.degrees(k) for k in range(am)) + (l - am))
-        return tuple(rows)
+        """Row of each kept coefficient in a shared radial weight (see :attr:`radial_blocks`)."""
+        return tuple(r + i % n for a, b, r, n in self.radial_blocks for i in range(b - a))
 
     @cached_property
     def kept_index(self) -> tuple[int, ...]:

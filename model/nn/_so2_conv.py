@@ -31,7 +31,7 @@ from torch import Tensor, nn
 
 from ._layout import EdgeLayout
 
-__all__ = ["RadialLayer", "SO2Convolution", "times_compact_radial"]
+__all__ = ["RadialLayer", "SO2Convolution"]
 
 
 class RadialLayer(NamedTuple):
@@ -50,24 +50,14 @@ class RadialLayer(NamedTuple):
         return torch.addmm(self.bias, self.hidden, self.weight.transpose(0, 1))
 
 
-def _shared_blocks(layout: EdgeLayout):
-    """``(a, b, r, n)`` per order ``m``: kept rows ``a:b`` (``+m`` then ``-m``, ``n`` each;
-    ``n = b - a`` for ``m = 0``) and their shared compact rows ``r:r + n``."""
-    offs, r = layout.block_offsets, 0
-    for m in range(layout.mmax + 1):
-        n = layout.degrees(m)
-        yield offs[m], offs[m + 1], r, n
-        r += n
-
-
-def times_compact_radial(x: Tensor, radial: Tensor, layout: EdgeLayout, *, inplace: bool = False) -> Tensor:
+def _times_compact_radial(x: Tensor, radial: Tensor, layout: EdgeLayout, *, inplace: bool = False) -> Tensor:
     """``x * radial`` for ``x`` ``(E, kept, C)`` and compact ``radial`` ``(E, radial_size * C)``
     (or ``(E, radial_size, C)``), each compact row applied to its ``+m`` and ``-m`` rows;
     into ``x`` with ``inplace``."""
     e, c = x.shape[0], x.shape[-1]
     r = radial.view(e, -1, c)
     out = x if inplace else torch.empty_like(x)
-    for a, b, ra, n in _shared_blocks(layout):
+    for a, b, ra, n in layout.radial_blocks:
         pairs = (b - a) // n
         torch.mul(
             x[:, a:b].view(e, pairs, n, c), r[:, None, ra : ra + n], out=out[:, a:b].view(e, pairs, n, c)
@@ -80,7 +70,7 @@ def _compact_radial_grad(g: Tensor, x: Tensor, layout: EdgeLayout) -> Tensor:
     product ``g`` ``(E, kept, C)``: ``g * x`` summed over each ``(+m, -m)`` pair."""
     e, c = x.shape[0], x.shape[-1]
     out = x.new_empty(e, layout.radial_size, c)
-    for a, b, ra, n in _shared_blocks(layout):
+    for a, b, ra, n in layout.radial_blocks:
         o = out[:, ra : ra + n]
         torch.mul(g[:, a : a + n], x[:, a : a + n], out=o)
         if b - a > n:
@@ -136,7 +126,7 @@ class _SO2Function(torch.autograd.Function):
             g_radial = gxr * x
             return None, gxr.mul_(radial), gbias, None, *grads, g_radial
         g_radial = _compact_radial_grad(gxr, x, conv.layout)
-        gx = times_compact_radial(gxr, radial, conv.layout, inplace=True)
+        gx = _times_compact_radial(gxr, radial, conv.layout, inplace=True)
         hidden, weight, _ = radial_args  # a RadialLayer
         g_hidden = g_radial @ weight
         return None, gx, gbias, None, *grads, g_hidden, g_radial.transpose(0, 1) @ hidden, g_radial.sum(0)
@@ -153,7 +143,7 @@ def _times_radial(
     if len(args) == 1:
         return x * args[0]
     values = RadialLayer(*args).values() if radial is None else radial
-    return times_compact_radial(x, values, layout)
+    return _times_compact_radial(x, values, layout)
 
 
 class SO2Convolution(nn.Module):
@@ -225,7 +215,7 @@ class SO2Convolution(nn.Module):
             args = () if radial is None else tuple(radial) if isinstance(radial, RadialLayer) else (radial,)
             return _SO2Function.apply(self, x, bias, len(weights), *weights, *args)
         if isinstance(radial, RadialLayer):
-            x = times_compact_radial(x, radial.values(), self.layout, inplace=True)
+            x = _times_compact_radial(x, radial.values(), self.layout, inplace=True)
         elif radial is not None:
             x = x.mul_(radial)
         return self._blocks(x, weights, bias)
