@@ -66,6 +66,12 @@ def _train(argv: list[str]) -> int:
     return train_main(argv)
 
 
+def _evaluate(argv: list[str]) -> int:
+    from orbitgrasp.model.training.cli import evaluate_main
+
+    return evaluate_main(argv)
+
+
 def _render(argv: list[str]) -> int:
     return render_main(argv)
 
@@ -75,6 +81,7 @@ _DELEGATED = {
     "bench": _bench,
     "benchmark": _benchmark,
     "datagen": _datagen,
+    "evaluate": _evaluate,
     "prepare": _prepare,
     "render": _render,
     "train": _train,
@@ -103,6 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("bench", help="time the network's presets (orbitgrasp bench --help for options)")
     sub.add_parser("benchmark", help="clutter-removal benchmark in PyBullet (orbitgrasp benchmark --help)")
     sub.add_parser("datagen", help="label training grasps in simulation (orbitgrasp datagen --help)")
+    sub.add_parser("evaluate", help="score weights on a bundle's held-out grasps (AP; orbitgrasp evaluate --help)")
     sub.add_parser("prepare", help="rebuild the clouds of datagen shards into a training bundle")
     sub.add_parser("render", help="draw grasps, a point's quality sphere or a benchmark as PNG")
     sub.add_parser("train", help="train the network on a bundle (orbitgrasp train --help)")

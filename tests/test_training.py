@@ -130,6 +130,34 @@ def test_a_few_steps_lower_the_loss(tmp_path: Path, bundle: TrainingBundle) -> N
         assert torch.equal(a, b.cpu())
 
 
+def test_evaluate_scores_weights_on_the_run_s_held_out_grasps(tmp_path: Path, bundle: TrainingBundle, capsys) -> None:
+    from orbitgrasp.cli import main as cli_main
+
+    config = replace(CFG, steps=10, val_every=5)
+    trainer = Trainer(bundle, tmp_path / "run", config)
+    card = trainer.fit(progress=False)
+    best = json.loads((tmp_path / "run" / "best.json").read_text())
+    bundle.save(tmp_path / "b.npz")
+    weights = [tmp_path / "run" / "model.safetensors", tmp_path / "run" / "best.safetensors"]
+    argv = ["evaluate", "--data", str(tmp_path / "b.npz"), *map(str, weights), "--val-fraction", "0.34", "--json"]
+    assert cli_main(argv) == 0
+    out = json.loads(capsys.readouterr().out)
+    held_out = trainer.val_examples
+    assert out["examples"] == len(held_out) and out["grasps"] == sum(len(e.labels) for e in held_out)
+    # the same figures the run's own validation gave these weights
+    for path, expected in zip(weights, (card["validation"], best["validation"])):
+        got = out["results"][str(path)]
+        assert set(got) == set(expected)
+        for key, value in expected.items():
+            assert got[key] == pytest.approx(value, rel=1e-6, abs=1e-9), key
+    # another seed holds out other scenes: other figures
+    assert cli_main([*argv, "--seed", "1"]) == 0
+    other = json.loads(capsys.readouterr().out)["results"][str(weights[0])]
+    assert other["val_positive_rate"] != pytest.approx(card["validation"]["val_positive_rate"])
+    assert cli_main(["evaluate", "--data", str(tmp_path / "b.npz"), str(weights[0]), "--val-fraction", "0"]) == 1
+    assert "no held-out grasps" in capsys.readouterr().err
+
+
 def _log(folder: Path) -> list[dict[str, str]]:
     with (folder / "log.csv").open(newline="") as f:
         return list(csv.DictReader(f))

@@ -1,4 +1,5 @@
-"""``orbitgrasp train``: one self-contained command from a bundle to weights and a log."""
+"""``orbitgrasp train``: one self-contained command from a bundle to weights and a log;
+``orbitgrasp evaluate``: several weights scored on one bundle's held-out grasps."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from pathlib import Path
 
 from .trainer import TrainConfig
 
-__all__ = ["main", "parser"]
+__all__ = ["evaluate_main", "evaluate_parser", "main", "parser"]
 
 
 def parser() -> argparse.ArgumentParser:
@@ -88,4 +89,56 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(json.dumps({"step": card["training"]["steps_done"], "validation": card["validation"],
                       "weights": str(args.out / "model.safetensors"), "sha256": card["sha256"],
                       "tensor_sha256": card["tensor_sha256"]}, indent=2))
+    return 0
+
+
+def evaluate_parser() -> argparse.ArgumentParser:
+    d = TrainConfig()
+    p = argparse.ArgumentParser(
+        prog="orbitgrasp evaluate",
+        description="Score weights on the held-out scenes of a bundle (the scenes `orbitgrasp train` "
+        "holds out with the same --val-fraction and --seed): loss, accuracy and average precision "
+        "over the same grasps for every weights file, so the figures pair.",
+    )
+    p.add_argument("--data", type=Path, required=True, help="bundle (.npz)")
+    p.add_argument("weights", type=Path, nargs="+", help="weights files (.safetensors)")
+    p.add_argument("--val-fraction", type=float, default=d.val_fraction)
+    p.add_argument("--seed", type=int, default=d.seed, help="the training run's seed (it picks the scenes)")
+    p.add_argument("--targets", choices=["feasible", "all"], default=d.targets)
+    p.add_argument("--json", action="store_true", help="one JSON object instead of a table")
+    return p
+
+
+def evaluate_main(argv: Sequence[str] | None = None) -> int:
+    args = evaluate_parser().parse_args(argv)
+    import torch
+
+    from orbitgrasp.model.data.bundle import TrainingBundle
+    from orbitgrasp.model.network import configure_cpu_allocator
+    from orbitgrasp.model.weights_io import load_weights
+
+    from .trainer import evaluate, held_out_examples
+
+    configure_cpu_allocator()
+    bundle = TrainingBundle.load(args.data)
+    examples = held_out_examples(bundle, val_fraction=args.val_fraction, seed=args.seed, targets=args.targets)
+    if not examples:
+        print(f"{args.data}: no held-out grasps with --val-fraction {args.val_fraction}", file=sys.stderr)
+        return 1
+    grasps = int(sum(len(e.labels) for e in examples))
+    results = {}
+    for path in args.weights:
+        model, _ = load_weights(path)
+        results[str(path)] = evaluate(model, examples, torch.device("cpu"))
+    if args.json:
+        print(json.dumps({"data": str(args.data), "examples": len(examples), "grasps": grasps,
+                          "results": results}, indent=2))
+        return 0
+    rate = next(iter(results.values()))["val_positive_rate"]
+    print(f"{args.data}: {len(examples)} held-out neighbourhoods, {grasps} grasps, positive rate {rate:.3f}")
+    print("| weights | AP | balanced accuracy | accuracy | loss |")
+    print("| --- | --- | --- | --- | --- |")
+    for path, r in results.items():
+        print(f"| {path} | {r['val_ap']:.3f} | {r['val_balanced_accuracy']:.3f} | {r['val_accuracy']:.3f} "
+              f"| {r['val_loss']:.3f} |")
     return 0

@@ -125,6 +125,70 @@ def average_precision(scores: np.ndarray, labels: np.ndarray) -> float:
     return float(precision[hits].mean())
 
 
+def example_logits(
+    model: GraspQualityNet, examples: list[Example], device: torch.device, *, amp: bool = False
+) -> tuple[list[Tensor], list[Tensor]]:
+    """One ragged forward over ``examples``: per example, its grasps' orbit logits ``(G,)``
+    and labels ``(G,)`` (``amp``: bf16 autocast, on CUDA only)."""
+    points = torch.cat([e.points for e in examples]).to(device)
+    normals = torch.cat([e.normals for e in examples]).to(device)
+    sizes = [len(e.points) for e in examples]
+    batch = torch.repeat_interleave(torch.arange(len(examples), device=device), torch.tensor(sizes, device=device))
+    use_amp = amp and device.type == "cuda"
+    with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
+        coeffs = model(points, normals, batch)
+    coeffs = coeffs.float()
+    logits, labels, start = [], [], 0
+    for e, size in zip(examples, sizes):
+        c = coeffs[start + e.rows.to(device)]  # (G, K)
+        logits.append(orbit_logits(c, e.approaches.to(device)[:, None, :]).squeeze(1))
+        labels.append(e.labels.to(device))
+        start += size
+    return logits, labels
+
+
+@torch.no_grad()
+def evaluate(
+    model: GraspQualityNet, examples: list[Example], device: torch.device, *, amp: bool = False
+) -> dict[str, float]:
+    """Balanced loss, accuracy, balanced accuracy and average precision of ``model`` (put in
+    eval mode) over the grasps of ``examples``, one example per forward; ``{}`` without
+    examples. Keys: ``val_loss``, ``val_accuracy``, ``val_balanced_accuracy``, ``val_ap``,
+    ``val_positive_rate``."""
+    if not examples:
+        return {}
+    model.eval()
+    losses, scores, labels = [], [], []
+    for e in examples:
+        (lg,), (lb,) = example_logits(model, [e], device, amp=amp)
+        losses.append(float(balanced_bce(lg, lb)))
+        scores.append(lg.cpu().numpy())
+        labels.append(lb.cpu().numpy())
+    s, y = np.concatenate(scores), np.concatenate(labels)
+    pos = y > 0.5
+    acc_pos = float(((s > 0) == pos)[pos].mean()) if pos.any() else float("nan")
+    acc_neg = float(((s > 0) == pos)[~pos].mean()) if (~pos).any() else float("nan")
+    return {
+        "val_loss": float(np.mean(losses)),
+        "val_accuracy": float(((s > 0) == pos).mean()),
+        "val_balanced_accuracy": float(np.nanmean([acc_pos, acc_neg])),
+        "val_ap": average_precision(s, y),
+        "val_positive_rate": float(pos.mean()),
+    }
+
+
+def held_out_examples(
+    bundle: TrainingBundle, *, val_fraction: float = 0.1, seed: int = 0, targets: str = "feasible"
+) -> list[Example]:
+    """The validation examples a :class:`Trainer` with these settings holds out of ``bundle``
+    (the same scenes and grasps), to score other weights on them."""
+    if targets not in ("feasible", "all"):
+        raise ValueError(f"targets must be 'feasible' or 'all', got {targets!r}")
+    use = feasible_mask(bundle) if targets == "feasible" else None
+    _, val_scenes = split_scenes(bundle.num_scenes, val_fraction, seed)
+    return build_examples(bundle, val_scenes, grasps=use)
+
+
 def _lr_lambda(config: TrainConfig):
     def f(step: int) -> float:
         if step < config.warmup_steps:
@@ -279,22 +343,7 @@ class Trainer:
         return out
 
     def _forward(self, examples: list[Example]) -> tuple[list[Tensor], list[Tensor]]:
-        dev = self.device
-        points = torch.cat([e.points for e in examples]).to(dev)
-        normals = torch.cat([e.normals for e in examples]).to(dev)
-        sizes = [len(e.points) for e in examples]
-        batch = torch.repeat_interleave(torch.arange(len(examples), device=dev), torch.tensor(sizes, device=dev))
-        use_amp = self.config.amp and dev.type == "cuda"
-        with torch.autocast(device_type=dev.type, dtype=torch.bfloat16, enabled=use_amp):
-            coeffs = self.model(points, normals, batch)
-        coeffs = coeffs.float()
-        logits, labels, start = [], [], 0
-        for e, size in zip(examples, sizes):
-            c = coeffs[start + e.rows.to(dev)]  # (G, K)
-            logits.append(orbit_logits(c, e.approaches.to(dev)[:, None, :]).squeeze(1))
-            labels.append(e.labels.to(dev))
-            start += size
-        return logits, labels
+        return example_logits(self.model, examples, self.device, amp=self.config.amp)
 
     def _backward_group(self, examples: list[Example], group: int) -> tuple[Tensor, list[Tensor], list[Tensor]]:
         """Forward and backward of one data-parallel group (in its own thread): its share of
@@ -332,29 +381,9 @@ class Trainer:
             acc = ((lg > 0).float() == lb).float().mean()
         return {"loss": loss.item(), "accuracy": acc.item(), "grad_norm": grad_norm.item()}
 
-    @torch.no_grad()
     def validate(self) -> dict[str, float]:
         """Balanced loss, accuracy and average precision over the validation grasps."""
-        if not self.val_examples:
-            return {}
-        self.model.eval()
-        losses, scores, labels = [], [], []
-        for e in self.val_examples:
-            (lg,), (lb,) = self._forward([e])
-            losses.append(float(balanced_bce(lg, lb)))
-            scores.append(lg.cpu().numpy())
-            labels.append(lb.cpu().numpy())
-        s, y = np.concatenate(scores), np.concatenate(labels)
-        pos = y > 0.5
-        acc_pos = float(((s > 0) == pos)[pos].mean()) if pos.any() else float("nan")
-        acc_neg = float(((s > 0) == pos)[~pos].mean()) if (~pos).any() else float("nan")
-        return {
-            "val_loss": float(np.mean(losses)),
-            "val_accuracy": float(((s > 0) == pos).mean()),
-            "val_balanced_accuracy": float(np.nanmean([acc_pos, acc_neg])),
-            "val_ap": average_precision(s, y),
-            "val_positive_rate": float(pos.mean()),
-        }
+        return evaluate(self.model, self.val_examples, self.device, amp=self.config.amp)
 
     # -- the loop ---------------------------------------------------------------------
     def _request_stop(self, signum: int, frame: object) -> None:
