@@ -139,7 +139,7 @@ def test_evaluate_scores_weights_on_the_run_s_held_out_grasps(tmp_path: Path, bu
     best = json.loads((tmp_path / "run" / "best.json").read_text())
     bundle.save(tmp_path / "b.npz")
     weights = [tmp_path / "run" / "model.safetensors", tmp_path / "run" / "best.safetensors"]
-    argv = ["evaluate", "--data", str(tmp_path / "b.npz"), *map(str, weights), "--val-fraction", "0.34", "--json"]
+    argv = ["evaluate", "--data", str(tmp_path / "b.npz"), *map(str, weights), "--val-fraction", "0.34", "--threads", "1", "--json"]
     assert cli_main(argv) == 0
     out = json.loads(capsys.readouterr().out)
     held_out = trainer.val_examples

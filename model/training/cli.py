@@ -105,6 +105,7 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-fraction", type=float, default=d.val_fraction)
     p.add_argument("--seed", type=int, default=d.seed, help="the training run's seed (it picks the scenes)")
     p.add_argument("--targets", choices=["feasible", "all"], default=d.targets)
+    p.add_argument("--threads", type=int, default=None, help="CPU threads for torch (default: torch's)")
     p.add_argument("--json", action="store_true", help="one JSON object instead of a table")
     return p
 
@@ -120,6 +121,8 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
     from .trainer import evaluate, held_out_examples
 
     configure_cpu_allocator()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     bundle = TrainingBundle.load(args.data)
     examples = held_out_examples(bundle, val_fraction=args.val_fraction, seed=args.seed, targets=args.targets)
     if not examples:
