@@ -177,15 +177,22 @@ def evaluate(
     }
 
 
+def _split(
+    bundle: TrainingBundle, val_fraction: float, seed: int, targets: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``(train scenes, held-out scenes, grasp mask or None)`` of a run with these settings."""
+    if targets not in ("feasible", "all"):
+        raise ValueError(f"targets must be 'feasible' or 'all', got {targets!r}")
+    use = feasible_mask(bundle) if targets == "feasible" else None
+    return (*split_scenes(bundle.num_scenes, val_fraction, seed), use)
+
+
 def held_out_examples(
     bundle: TrainingBundle, *, val_fraction: float = 0.1, seed: int = 0, targets: str = "feasible"
 ) -> list[Example]:
     """The validation examples a :class:`Trainer` with these settings holds out of ``bundle``
     (the same scenes and grasps), to score other weights on them."""
-    if targets not in ("feasible", "all"):
-        raise ValueError(f"targets must be 'feasible' or 'all', got {targets!r}")
-    use = feasible_mask(bundle) if targets == "feasible" else None
-    _, val_scenes = split_scenes(bundle.num_scenes, val_fraction, seed)
+    _, val_scenes, use = _split(bundle, val_fraction, seed, targets)
     return build_examples(bundle, val_scenes, grasps=use)
 
 
@@ -228,14 +235,11 @@ class Trainer:
             torch.set_num_threads(1)
         elif config.threads:
             torch.set_num_threads(config.threads)
-        if config.targets not in ("feasible", "all"):
-            raise ValueError(f"targets must be 'feasible' or 'all', got {config.targets!r}")
         if config.edge_dtype not in PRECISIONS:
             raise ValueError(f"edge_dtype must be one of {', '.join(PRECISIONS)}, got {config.edge_dtype!r}")
         #: the edge precision this run uses ("auto" resolved on this machine)
         self.edge_precision = resolve_precision(config.edge_dtype, self.device)
-        use = feasible_mask(bundle) if config.targets == "feasible" else None
-        train_scenes, val_scenes = split_scenes(bundle.num_scenes, config.val_fraction, config.seed)
+        train_scenes, val_scenes, use = _split(bundle, config.val_fraction, config.seed, config.targets)
         self.train_examples = build_examples(bundle, train_scenes, grasps=use)
         self.val_examples = build_examples(bundle, val_scenes, grasps=use)
         if not self.train_examples:
