@@ -14,6 +14,14 @@ quirks are handled once:
   that loaded it destroys the process's one EGL context, which breaks (or crashes) the
   renders of any other live EGL world, so at most one live world per process uses EGL;
   further worlds render with the tiny renderer (check :attr:`World.egl`).
+- The EGL renderer keeps the first visual mesh it loads from a file until the next
+  ``resetSimulation`` and gives it to every later body with a mesh of the same file name,
+  whatever its ``globalScaling`` (the collision shape does scale; the tiny renderer draws
+  each at its own): a second can of one kind in a scene, or an object drawn again at
+  another scale, would be drawn at the first one's size while physics uses its own.
+  :meth:`World.load_urdf` loads such a body through a copy of its URDF whose visual meshes
+  are links with names of their own (:meth:`World._rescaled_urdf`), so the camera sees
+  what physics simulates, with either renderer.
 
 Poses are 4x4 homogeneous matrices ``T_world_frame`` (metres); quaternions are
 ``(x, y, z, w)`` as in :mod:`orbitgrasp.model.so3` (PyBullet's order too).
@@ -22,8 +30,12 @@ Poses are 4x4 homogeneous matrices ``T_world_frame`` (metres); quaternions are
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import pkgutil
+import shutil
+import tempfile
+import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -124,6 +136,11 @@ class World:
         self._closed = False
         self.sim_time = 0.0
         self._com_offsets: dict[int, np.ndarray] = {}
+        # Scale of the first load of each URDF since the last reset, and the rewritten URDFs
+        # (under a temporary folder) that give a visual mesh another scale.
+        self._visual_scales: dict[Path, float] = {}
+        self._rescaled: dict[tuple[Path, float], Path] = {}
+        self._tmp: Path | None = None
         self.reset()
 
     # -- lifecycle --------------------------------------------------------------------
@@ -148,6 +165,7 @@ class World:
         self.p.setGravity(0.0, 0.0, self.gravity)
         self.sim_time = 0.0
         self._com_offsets.clear()
+        self._visual_scales.clear()
 
     def close(self) -> None:
         if self._closed:
@@ -157,6 +175,8 @@ class World:
             self.p.disconnect()
         if self.egl:
             World._egl_live -= 1
+        if self._tmp is not None:
+            shutil.rmtree(self._tmp, ignore_errors=True)
 
     def __enter__(self) -> Self:
         return self
@@ -188,9 +208,17 @@ class World:
         scale: float = 1.0,
         fixed: bool = False,
     ) -> int:
-        """Load a URDF with its base **link frame** at ``t_world_link``; returns the body id."""
+        """Load a URDF with its base **link frame** at ``t_world_link``; returns the body id.
+
+        Rendered at ``scale`` too when the same file was loaded at another scale since the
+        last :meth:`reset` (see the module docstring).
+        """
         t = np.eye(4) if t_world_link is None else t_world_link
         pos, quat = pose_to_pos_quat(t)
+        source = Path(path).resolve()
+        first = self._visual_scales.setdefault(source, float(scale))
+        if not math.isclose(first, scale, rel_tol=1e-9, abs_tol=0.0):
+            path = self._rescaled_urdf(source, float(scale))
         body = self.p.loadURDF(
             str(path),
             pos,
@@ -201,6 +229,32 @@ class World:
         self._register(body)
         self.set_link_pose(body, t)
         return body
+
+    def _rescaled_urdf(self, urdf: Path, scale: float) -> Path:
+        """A copy of ``urdf`` whose visual meshes are links named for ``scale`` (so no
+        renderer cache holds them at another scale) and whose other file references are
+        absolute; made once per world."""
+        key = (urdf, scale)
+        if key in self._rescaled:
+            return self._rescaled[key]
+        if self._tmp is None:
+            self._tmp = Path(tempfile.mkdtemp(prefix="orbitgrasp-urdf-"))
+        tag = f"{len(self._rescaled):04d}"
+        tree = ET.parse(urdf)
+        for element in tree.iter():
+            name = element.get("filename")
+            if name is None or "://" in name:
+                continue
+            target = (urdf.parent / name).resolve()
+            if element.tag == "mesh" and any(v.find(".//mesh") is element for v in tree.iter("visual")):
+                link = self._tmp / f"{tag}-{target.name}"
+                link.symlink_to(target)
+                target = link
+            element.set("filename", str(target))
+        out = self._tmp / f"{tag}-{urdf.name}"
+        tree.write(out)
+        self._rescaled[key] = out
+        return out
 
     def _register(self, body: int) -> None:
         # Inertial origin of the base in the link frame: PyBullet reports the COM frame.

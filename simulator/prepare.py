@@ -5,7 +5,11 @@ the cameras, the renderer and the noise seed. Restoring the objects (no physics)
 rendering the same cameras and drawing the same noise reproduces the observation; the
 preprocessing of data generation then gives back the very cloud the contacts were
 sampled from. :func:`prepare_bundle` checks that: every labelled contact must be a point
-of the rebuilt cloud (to 1e-6 m), else the scene is reported and left out.
+of the rebuilt cloud (to 1e-6 m). Labels whose contact is not are reported and left out
+(:data:`MAX_LOST_FRACTION` of a scene's at most, else the whole scene is). Shards made
+before :class:`~.bullet.World` drew a reloaded object at its own scale have such labels: a
+second instance of one object in a scene, or one drawn again after a rejected placement,
+was rendered at the first instance's size, and its contacts lie on that surface.
 """
 
 from __future__ import annotations
@@ -29,7 +33,10 @@ from .camera import Camera, Intrinsics, observe
 from .hand import Hand
 from .scene import TABLE_HEIGHT, Scene, SceneSpec
 
-__all__ = ["camera_from_dict", "prepare_bundle", "rebuild_cloud"]
+__all__ = ["MAX_LOST_FRACTION", "camera_from_dict", "prepare_bundle", "rebuild_cloud"]
+
+#: A scene whose labels are more than this fraction off its rebuilt cloud is left out whole.
+MAX_LOST_FRACTION = 0.5
 
 log = logging.getLogger(__name__)
 
@@ -109,20 +116,31 @@ def _job_config(folder: Path) -> dict[str, Any]:
 def _bundle_of_shard(
     world: World, path: Path, objects_root: Path | None, generated_with: str | None, source: str,
     gripper: str = "panda",
-) -> tuple[TrainingBundle, int]:
+) -> tuple[TrainingBundle | None, int, int]:
+    """One shard's scenes as a bundle; also the number of scenes and of labels left out."""
     shard = read_shard(path)
-    parts, skipped = [], 0
+    parts, skipped, dropped = [], 0, 0
     for local, entry in enumerate(shard.scenes):
         recs: GraspRecords = shard.records.take(np.flatnonzero(shard.records.scene == local))
         if len(recs) == 0:
             continue
         cloud = rebuild_cloud(world, entry, objects_root=objects_root, generated_with=generated_with)
         dist, rows = cKDTree(cloud.points.astype(np.float64)).query(recs.point.astype(np.float64), k=1)
-        if dist.max() > 1e-6:
-            log.warning("%s scene %s: %d contacts are not in the rebuilt cloud (max %.2e m); skipped",
-                        path.name, entry["id"], int((dist > 1e-6).sum()), dist.max())
-            skipped += 1
-            continue
+        found = dist <= 1e-6
+        if not found.all():
+            lost = int((~found).sum())
+            whole = lost > MAX_LOST_FRACTION * len(recs)
+            log.warning("%s scene %s: %d of %d labels have contacts not in the rebuilt cloud (objects %s, "
+                        "up to %.2e m off); %s", path.name, entry["id"], lost, len(recs),
+                        sorted({int(o) for o in recs.object[~found]}), dist.max(),
+                        "scene skipped" if whole else "those labels left out")
+            if whole:
+                skipped += 1
+                dropped += len(recs)
+                continue
+            dropped += lost
+            keep = np.flatnonzero(found)
+            recs, rows = recs.take(keep), rows[keep]
         n = len(recs)
         parts.append(
             TrainingBundle(
@@ -134,13 +152,18 @@ def _bundle_of_shard(
                          "gripper": gripper}],
             )
         )
-    return (TrainingBundle.concatenate(parts) if parts else None), skipped  # type: ignore[return-value]
+    return (TrainingBundle.concatenate(parts) if parts else None), skipped, dropped
 
 
 def prepare_bundle(
     datasets: list[Path], out: Path, *, objects_root: Path | None = None, progress: bool = True
 ) -> TrainingBundle:
-    """Rebuild every scene of the shards in ``datasets`` (dataset folders) into one bundle at ``out``."""
+    """Rebuild every scene of the shards in ``datasets`` (dataset folders) into one bundle at ``out``.
+
+    Raises:
+        FileNotFoundError: no shards.
+        ValueError: labels for two grippers, or no scene left once the checks have run.
+    """
     shards = [(d, p) for d in datasets for p in sorted(Path(d).glob("shard-*.npz"))]
     if not shards:
         raise FileNotFoundError(f"no shards in {', '.join(map(str, datasets))}")
@@ -151,16 +174,20 @@ def prepare_bundle(
     if len(grippers) > 1:
         raise ValueError(f"the datasets label grasps for different grippers ({', '.join(sorted(grippers))}): "
                          "a model learns one hand's grasp quality, bundle them separately")
-    parts, skipped = [], 0
+    parts, skipped, dropped = [], 0, 0
     with World() as world:
         for d, p in tqdm(shards, desc="rebuild clouds", unit="shard", disable=not progress):
             job = jobs[Path(d)]
-            b, s = _bundle_of_shard(world, p, objects_root, job.get("objects"), source=f"{Path(d).name}/{p.name}",
-                                    gripper=job.get("gripper", "panda"))
+            b, s, n = _bundle_of_shard(world, p, objects_root, job.get("objects"),
+                                       source=f"{Path(d).name}/{p.name}", gripper=job.get("gripper", "panda"))
             skipped += s
+            dropped += n
             if b is not None:
                 parts.append(b)
+    if not parts:
+        raise ValueError(f"no scene of {', '.join(map(str, datasets))} left to bundle ({skipped} skipped)")
     bundle = TrainingBundle.concatenate(parts)
     bundle.save(out)
-    log.info("bundle %s: %d scenes, %d grasps, %d scenes skipped", out, bundle.num_scenes, len(bundle.label), skipped)
+    log.info("bundle %s: %d scenes, %d grasps; %d scenes skipped, %d labels left out", out, bundle.num_scenes,
+             len(bundle.label), skipped, dropped)
     return bundle

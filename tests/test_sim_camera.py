@@ -248,3 +248,36 @@ def test_segmentation_ids_match_scene_bodies(tmp_path: Path) -> None:
             lo, hi = world.aabb(b)
             p = obs.points[obs.bodies == b]
             assert ((p >= lo - 2e-3) & (p <= hi + 2e-3)).all()
+
+
+@pytest.mark.parametrize("egl", [True, False], ids=["egl", "tiny"])
+@pytest.mark.parametrize("first", ["removed", "present"])
+def test_a_reloaded_mesh_is_drawn_at_its_own_scale(tmp_path: Path, egl: bool, first: str) -> None:
+    """The EGL renderer keeps the first visual mesh of a file for later bodies of any
+    scale; the world must draw each body at its own (as physics simulates it)."""
+    urdf = ObjectSet.builtin("packed", "train", count=1, cache_dir=tmp_path).models[0].urdf
+    camera = Camera(Intrinsics(), look_at((0.45, 0.15, 0.45), (0.18, 0.18, 0.05)))
+
+    def drawn_extent(world: World, body: int) -> np.ndarray:
+        obs = observe(world, [camera], noise_std=0.0)
+        p = obs.points[obs.bodies == body]
+        assert len(p) > 100
+        return p.max(axis=0) - p.min(axis=0)
+
+    extents = {}
+    for case in ("alone", first):
+        with World(egl=egl) as world:
+            scene = Scene(world, cache_dir=tmp_path)
+            scene.setup_table()
+            if case != "alone":
+                other = scene.add_object(urdf, pose((0.06, 0.30, 0.10)), 0.6)
+                if case == "removed":
+                    scene.remove_object(other)
+            body = scene.add_object(urdf, pose((0.18, 0.18, 0.10)), 0.9)
+            extents[case] = drawn_extent(world, body)
+            world.reset()  # after a reset the first load of a file is drawn as loaded
+            scene = Scene(world, cache_dir=tmp_path)
+            scene.setup_table()
+            again = scene.add_object(urdf, pose((0.18, 0.18, 0.10)), 0.9)
+            np.testing.assert_allclose(drawn_extent(world, again), extents["alone"], atol=1e-3)
+    np.testing.assert_allclose(extents[first], extents["alone"], atol=1e-3)

@@ -202,6 +202,41 @@ def test_prepared_bundle_rebuilds_every_cloud_from_its_spec(tmp_path: Path) -> N
     assert {s["gripper"] for s in back.scenes} == {config.gripper}
 
 
+def test_prepare_leaves_out_labels_off_the_rebuilt_cloud(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """Labels whose contact is not a point of the rebuilt cloud (as in shards rendered while a
+    reloaded mesh kept its first scale) are left out; a scene that would lose most is skipped."""
+    from orbitgrasp.model.data import Shard, write_shard
+    from orbitgrasp.model.data.bundle import TrainingBundle
+    from orbitgrasp.simulator.prepare import prepare_bundle
+
+    config = replace(SMALL, scenes=1)
+    run_datagen(config, tmp_path / "data", workers=1, progress=False)
+    path = tmp_path / "data" / shard_name(0)
+    shard = read_shard(path)
+    recs = shard.records
+    objects = np.unique(recs.object)
+    assert len(objects) >= 2, "the scene needs two labelled objects"
+    moved = recs.object == objects[0]
+    for case, shift in (("one object", moved), ("every object", np.ones(len(recs), bool))):
+        point = recs.point.copy()
+        point[shift] += np.float32(0.002)  # 2 mm off its surface point
+        write_shard(path, Shard(shard.scenes, replace(recs, point=point)))
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="orbitgrasp.simulator.prepare"):
+            if case == "every object":
+                with pytest.raises(ValueError, match=r"no scene .* left to bundle"):
+                    prepare_bundle([tmp_path / "data"], tmp_path / "bundle.npz", progress=False)
+                assert "scene skipped" in caplog.text
+                continue
+            prepare_bundle([tmp_path / "data"], tmp_path / "bundle.npz", progress=False)
+        back = TrainingBundle.load(tmp_path / "bundle.npz")
+        assert back.num_scenes == 1 and len(back.label) == int((~moved).sum())
+        np.testing.assert_array_equal(back.label, recs.label[~moved])
+        np.testing.assert_array_equal(back.grasp_object, recs.object[~moved])
+        np.testing.assert_allclose(back.cloud(0)[0][back.grasp_row], recs.point[~moved], atol=1e-6)
+        assert f"{int(moved.sum())} of {len(recs)} labels" in caplog.text and "left out" in caplog.text
+
+
 def test_prepare_refuses_to_bundle_labels_of_two_grippers(tmp_path: Path) -> None:
     import json
 
