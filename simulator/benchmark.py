@@ -58,7 +58,7 @@ from orbitgrasp.model.cpu import usable_cores
 from orbitgrasp.model.detection import Grasps
 from orbitgrasp.model.grasp import GRIPPERS, gripper_preset
 
-from .bullet import World
+from .bullet import RENDER_REVISION, World
 from .camera import Observation, multi_view, observe, random_view
 from .execution import ExecutionConfig, GraspOutcome, execute_grasp
 from .hand import Hand, resolve_hand_urdf
@@ -584,6 +584,10 @@ def _check_resumable(out: Path, record: dict[str, Any]) -> None:
     if not path.exists():
         return
     old = json.loads(path.read_text())
+    if old.get("render_revision", 1) != record["render_revision"]:
+        raise ValueError(f"{out} holds a benchmark rendered with render revision {old.get('render_revision', 1)} "
+                         f"(this simulator: {record['render_revision']}; see orbitgrasp.simulator.bullet); "
+                         "use another --out")
     mine = {**record, "benchmark": {k: v for k, v in record["benchmark"].items() if k not in ("rounds", "runs")}}
     earlier = {"policy": "best", **old.get("benchmark", {})}  # folders from before the policy setting
     theirs = {**old, "benchmark": {k: v for k, v in earlier.items() if k not in ("rounds", "runs")}}
@@ -621,7 +625,8 @@ def run_benchmark(
     if config.save_images and out is None:
         raise ValueError("save_images needs an output folder (out)")
     options = dict(planner_options or {})
-    record = {"benchmark": config.to_dict(), "planner": planner, "planner_options": _jsonable(options)}
+    record = {"benchmark": config.to_dict(), "planner": planner, "planner_options": _jsonable(options),
+              "render_revision": RENDER_REVISION}
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         _check_resumable(out, record)

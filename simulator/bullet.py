@@ -47,6 +47,7 @@ from scipy.spatial.transform import Rotation
 from typing_extensions import Self
 
 __all__ = [
+    "RENDER_REVISION",
     "Contact",
     "World",
     "invert",
@@ -100,6 +101,13 @@ class Contact:
     normal: tuple[float, float, float]
     distance: float
     force: float
+
+
+#: What the renders of this module show, recorded by data generation (scene entries) and
+#: the benchmark (``config.json``) so that results of different renders are not mixed:
+#: 1, a body loaded from a file already loaded at another scale since the last reset was
+#: drawn at that first scale (EGL); 2, every body at its own.
+RENDER_REVISION = 2
 
 
 class World:

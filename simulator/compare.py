@@ -29,7 +29,7 @@ __all__ = ["Folder", "bootstrap_ci", "compare_main", "load", "paired_difference"
 #: Benchmark settings that must agree for two folders' rounds to be the same scenes and
 #: first views (the gripper and the planner may differ: they are what is compared).
 _PAIRED_KEYS = ("scene", "view", "seed", "split", "objects", "objects_per_round", "noise_std", "camera",
-                "protocol")
+                "protocol", "render_revision")
 
 
 @dataclass
@@ -56,7 +56,9 @@ class Folder:
 def load(path: Path) -> Folder:
     config = json.loads((path / "config.json").read_text())
     planner = str(config.get("planner", path.name))
-    return Folder(path, f"{path.name} ({planner})", config.get("benchmark", {}),
+    # folders from before the record rendered with revision 1 (orbitgrasp.simulator.bullet)
+    settings = {**config.get("benchmark", {}), "render_revision": config.get("render_revision", 1)}
+    return Folder(path, f"{path.name} ({planner})", settings,
                   _read_rows(path / "rounds.csv", RoundRecord), _read_rows(path / "grasps.csv", AttemptRecord))
 
 

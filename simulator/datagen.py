@@ -51,7 +51,7 @@ from orbitgrasp.model.grasp import GRIPPERS, GripperSpec, gripper_preset
 from orbitgrasp.model.orbit import hand_rotations, orbit_directions, table_backoff, tcp_positions
 from orbitgrasp.model.table import TableNormals
 
-from .bullet import World, pose
+from .bullet import RENDER_REVISION, World, pose
 from .camera import Camera, multi_view, observe, random_view
 from .execution import GraspOutcome, execute_grasp
 from .hand import Hand, resolve_hand_urdf
@@ -249,6 +249,7 @@ def label_scene(
         "noise_std": config.noise_std,
         "noise_seed": noise_seed,
         "renderer": "egl" if world.egl else "tiny",
+        "render_revision": RENDER_REVISION,
         "std_ratio": config.std_ratio,
     }
     if config.table_normals:

@@ -28,7 +28,7 @@ from orbitgrasp.model.data import GraspRecords, read_shard
 from orbitgrasp.model.data.bundle import TrainingBundle
 from orbitgrasp.model.table import TableNormals, level_normals_near_table
 
-from .bullet import World
+from .bullet import RENDER_REVISION, World
 from .camera import Camera, Intrinsics, observe
 from .hand import Hand
 from .scene import TABLE_HEIGHT, Scene, SceneSpec
@@ -131,8 +131,9 @@ def _bundle_of_shard(
             lost = int((~found).sum())
             whole = lost > MAX_LOST_FRACTION * len(recs)
             log.warning("%s scene %s: %d of %d labels have contacts not in the rebuilt cloud (objects %s, "
-                        "up to %.2e m off); %s", path.name, entry["id"], lost, len(recs),
-                        sorted({int(o) for o in recs.object[~found]}), dist.max(),
+                        "up to %.2e m off; rendered with revision %d, this simulator's is %d); %s",
+                        source, entry["id"], lost, len(recs), sorted({int(o) for o in recs.object[~found]}),
+                        dist.max(), entry.get("render_revision", 1), RENDER_REVISION,
                         "scene skipped" if whole else "those labels left out")
             if whole:
                 skipped += 1

@@ -175,3 +175,22 @@ def test_an_out_folder_of_other_settings_is_refused(tmp_path):
     run_benchmark(BenchmarkConfig(scene="packed", rounds=1, seed=4), "baseline", out=tmp_path, progress=False)
     with pytest.raises(ValueError, match="other settings"):
         run_benchmark(BenchmarkConfig(scene="packed", rounds=1, seed=5), "baseline", out=tmp_path, progress=False)
+
+
+def test_results_of_another_render_revision_are_neither_resumed_nor_paired(tmp_path, capsys):
+    """Folders from before every body was drawn at its own scale (no ``render_revision``
+    in config.json: revision 1) show other scenes: no resume into them, no paired difference."""
+    from orbitgrasp.simulator.bullet import RENDER_REVISION
+
+    config = BenchmarkConfig(scene="packed", rounds=1, seed=4)
+    for name in ("old", "new"):
+        run_benchmark(config, "baseline", out=tmp_path / name, progress=False)
+    record = json.loads((tmp_path / "new" / "config.json").read_text())
+    assert record["render_revision"] == RENDER_REVISION
+    del record["render_revision"]
+    (tmp_path / "old" / "config.json").write_text(json.dumps(record))
+    with pytest.raises(ValueError, match="render revision 1"):
+        run_benchmark(config, "baseline", out=tmp_path / "old", progress=False)
+    assert load(tmp_path / "old").benchmark["render_revision"] == 1
+    assert compare_main([str(tmp_path / "old"), str(tmp_path / "new")]) == 0
+    assert "not the same scenes" in capsys.readouterr().out
