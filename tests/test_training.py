@@ -373,3 +373,28 @@ def test_a_checkpoint_from_before_a_setting_existed_resumes_with_its_default(tmp
     state["config"] = json.dumps(saved)
     torch.save(state, tmp_path / "checkpoint.pt")
     assert Trainer(bundle, tmp_path, config).step == 1
+
+
+def test_a_run_resumes_only_on_its_own_bundle(tmp_path: Path, bundle: TrainingBundle, caplog) -> None:
+    """The checkpoint records the bundle's content fingerprint: the same data in another file
+    resumes, other data is refused (its scene split would differ), and a checkpoint from
+    before the record resumes with a warning."""
+    config = replace(CFG, steps=2, val_every=100)
+    Trainer(bundle, tmp_path, config).fit(progress=False, max_steps=1)
+    bundle.save(tmp_path / "copy.npz")
+    copy = TrainingBundle.load(tmp_path / "copy.npz")
+    assert copy.fingerprint() == bundle.fingerprint()
+    assert Trainer(copy, tmp_path, config).step == 1
+    other = TrainingBundle(**{**bundle.__dict__, "label": 1 - bundle.label})
+    assert other.fingerprint() != bundle.fingerprint()
+    with pytest.raises(ValueError, match="another bundle"):
+        Trainer(other, tmp_path, config)
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    del state["data_fingerprint"]
+    torch.save(state, tmp_path / "checkpoint.pt")
+    with caplog.at_level("WARNING", logger="orbitgrasp.model.training.trainer"):
+        assert Trainer(other, tmp_path, config).step == 1
+    assert "does not record its bundle" in caplog.text
+    Trainer(bundle, tmp_path / "done", config).fit(progress=False)
+    card = json.loads((tmp_path / "done" / "card.json").read_text())
+    assert card["data"]["fingerprint"] == bundle.fingerprint()

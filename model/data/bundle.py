@@ -22,6 +22,7 @@ Read with ``allow_pickle=False``; written atomically.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -84,6 +85,18 @@ class TrainingBundle:
     @property
     def num_scenes(self) -> int:
         return len(self.scenes)
+
+    def fingerprint(self) -> str:
+        """SHA-256 (hex) of the contents: every array's dtype, shape and bytes, and the scene
+        list as canonical JSON. Equal for two files with the same data, whatever the zip
+        container's own bytes; a run records it to refuse resuming on other data."""
+        h = hashlib.sha256()
+        for name in _ARRAYS:
+            arr = getattr(self, name)
+            h.update(f"{name}:{arr.dtype.str}:{arr.shape}".encode())
+            h.update(arr.tobytes())
+        h.update(json.dumps(self.scenes, sort_keys=True, separators=(",", ":")).encode())
+        return h.hexdigest()
 
     def cloud(self, scene: int) -> tuple[np.ndarray, np.ndarray]:
         """``(points, normals)`` of one scene, ``(M_s, 3)`` each."""

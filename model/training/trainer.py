@@ -254,6 +254,7 @@ class Trainer:
             "val_examples": len(self.val_examples),
             "train_grasps": int(sum(len(e.labels) for e in self.train_examples)),
             "gripper": bundle_gripper(bundle),
+            "fingerprint": bundle.fingerprint(),
         }
         torch.manual_seed(config.seed)
         self.model = GraspQualityNet(get_preset(config.preset)).to(self.device)
@@ -295,6 +296,7 @@ class Trainer:
             "elapsed_s": self.elapsed_s,
             "best_ap": self.best_ap,
             "best_step": self.best_step,
+            "data_fingerprint": self.data_info["fingerprint"],
             "torch_rng": torch.get_rng_state(),
             "config": json.dumps(self.config.to_dict(), sort_keys=True),
         }
@@ -316,6 +318,12 @@ class Trainer:
         diff = {k for k in mine if k not in ignore and saved.get(k, defaults[k]) != mine[k]}
         if diff:
             raise ValueError(f"{self.out} holds a run with different settings: {sorted(diff)}")
+        theirs = state.get("data_fingerprint")
+        if theirs is None:  # checkpoints from before the record
+            log.warning("%s: the checkpoint does not record its bundle; resuming on this one unchecked", self.out)
+        elif theirs != self.data_info["fingerprint"]:
+            raise ValueError(f"{self.out} holds a run on another bundle (fingerprint {theirs[:12]}, this one "
+                             f"{self.data_info['fingerprint'][:12]}): the scene split would differ; use another --out")
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
