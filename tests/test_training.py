@@ -398,3 +398,16 @@ def test_a_run_resumes_only_on_its_own_bundle(tmp_path: Path, bundle: TrainingBu
     Trainer(bundle, tmp_path / "done", config).fit(progress=False)
     card = json.loads((tmp_path / "done" / "card.json").read_text())
     assert card["data"]["fingerprint"] == bundle.fingerprint()
+
+
+def test_the_train_command_names_its_data_and_whether_it_resumes(tmp_path: Path, bundle: TrainingBundle, capsys) -> None:
+    from orbitgrasp.cli import main as cli_main
+
+    bundle.save(tmp_path / "b.npz")
+    argv = ["train", "--data", str(tmp_path / "b.npz"), "--out", str(tmp_path / "run"), "--preset", "tiny",
+            "--steps", "2", "--val-fraction", "0.34", "--val-every", "100", "--threads", "1", "--no-progress"]
+    assert cli_main([*argv, "--max-steps", "1"]) == 0
+    err = capsys.readouterr().err
+    assert f"fingerprint {bundle.fingerprint()}" in err and "3 scenes (2 train, 1 held out)" in err and "new run" in err
+    assert cli_main(argv) == 0
+    assert "resuming at step 1" in capsys.readouterr().err

@@ -85,6 +85,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         print(f"cpu: {cpu_info().describe()}; edge precision {trainer.edge_precision} ({config.edge_dtype})",
               file=sys.stderr)
+    info = trainer.data_info
+    print(f"data: {args.data}, {info['scenes']} scenes ({info['train_scenes']} train, {info['val_scenes']} held out), "
+          f"{info['labels']} labels, fingerprint {info['fingerprint']}; "
+          f"{'resuming at step ' + str(trainer.step) if trainer.step else 'new run'} in {args.out}", file=sys.stderr)
     card = trainer.fit(progress=not args.no_progress, max_steps=args.max_steps)
     print(json.dumps({"step": card["training"]["steps_done"], "validation": card["validation"],
                       "weights": str(args.out / "model.safetensors"), "sha256": card["sha256"],
