@@ -249,12 +249,13 @@ class World:
             self._tmp = Path(tempfile.mkdtemp(prefix="orbitgrasp-urdf-"))
         tag = f"{len(self._rescaled):04d}"
         tree = ET.parse(urdf)
+        visual = {id(m) for v in tree.iter("visual") for m in v.iter("mesh")}
         for element in tree.iter():
             name = element.get("filename")
             if name is None or "://" in name:
                 continue
             target = (urdf.parent / name).resolve()
-            if element.tag == "mesh" and any(v.find(".//mesh") is element for v in tree.iter("visual")):
+            if id(element) in visual:
                 link = self._tmp / f"{tag}-{target.name}"
                 link.symlink_to(target)
                 target = link
