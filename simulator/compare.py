@@ -24,7 +24,8 @@ import numpy as np
 
 from .benchmark import AttemptRecord, RoundRecord, _read_rows
 
-__all__ = ["Folder", "bootstrap_ci", "compare_main", "load", "paired_difference", "report"]
+__all__ = ["Folder", "bootstrap_ci", "card_entry", "compare_main", "load", "paired_difference", "report",
+           "write_card"]
 
 #: Benchmark settings that must agree for two folders' rounds to be the same scenes and
 #: first views (the gripper and the planner may differ: they are what is compared).
@@ -138,6 +139,44 @@ def report(folders: Sequence[Folder], *, resamples: int = 2000) -> dict:
     return {"planners": planners, "pairs": pairs}
 
 
+def _pct1(x: float) -> float:
+    return round(100 * x, 1)
+
+
+def card_entry(rep: dict) -> dict:
+    """A :func:`report` in a model card's form: per planner (keyed by its label) the runs,
+    rounds, attempts, GSR and DR in percent with one decimal, their sample std over runs
+    (only with several runs), their CIs and the outcomes; per paired pair ``"A_minus_B"``
+    the rounds, the differences and their CIs in percentage points."""
+    entry: dict = {}
+    for p in rep["planners"]:
+        row: dict = {"runs": p["runs"], "rounds": p["rounds"], "attempts": p["attempts"]}
+        for metric in ("gsr", "dr"):
+            mean, std = p[metric]
+            row[metric] = _pct1(mean)
+            if p["runs"] > 1:
+                row[f"{metric}_std"] = _pct1(std)
+            row[f"{metric}_ci"] = [_pct1(v) for v in p[f"{metric}_ci"]]
+        row["outcomes"] = p["outcomes"]
+        entry[p["label"]] = row
+    for e in rep["pairs"]:
+        if e["paired"]:
+            entry[f"{e['a']}_minus_{e['b']}"] = {
+                "rounds": e["rounds"],
+                "gsr": _pct1(e["gsr"]), "gsr_ci": [_pct1(v) for v in e["gsr_ci"]],
+                "dr": _pct1(e["dr"]), "dr_ci": [_pct1(v) for v in e["dr_ci"]],
+            }
+    return entry
+
+
+def write_card(card_path: Path, section: str, scene: str, entry: dict) -> None:
+    """Set ``benchmark[section][scene]`` of the model card at ``card_path`` to ``entry``
+    (:func:`card_entry`); the section's other keys (its protocol text, other scenes) stay."""
+    card = json.loads(card_path.read_text())
+    card.setdefault("benchmark", {}).setdefault(section, {})[scene] = entry
+    card_path.write_text(json.dumps(card, indent=2, ensure_ascii=False) + "\n")
+
+
 def _pct(x: float) -> str:
     return f"{100 * x:5.1f}"
 
@@ -228,19 +267,32 @@ def compare_main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--markdown", action="store_true", help="print the report as Markdown tables (for READMEs)")
     p.add_argument("--names", default=None,
                    help="comma-separated labels, one per folder (default: 'folder (planner)')")
+    p.add_argument("--card", type=Path, default=None,
+                   help="also write the results into this model card (JSON) as benchmark.SECTION.SCENE; "
+                        "needs --names and --section, and folders of one scene")
+    p.add_argument("--section", default=None, help="the card's benchmark section (e.g. validation, test)")
     args = p.parse_args(argv)
     if args.json and args.markdown:
         p.error("--json and --markdown exclude each other")
     names = None if args.names is None else [n.strip() for n in args.names.split(",")]
     if names is not None and (len(names) != len(args.folders) or not all(names)):
         p.error(f"--names needs {len(args.folders)} non-empty labels, one per folder, got {args.names!r}")
+    if args.card is not None and (names is None or not args.section):
+        p.error("--card needs --names (the card's keys) and --section")
+    if args.card is not None and not args.card.is_file():
+        p.error(f"--card {args.card}: no such file")
     for f in args.folders:
         if not (f / "rounds.csv").is_file() or not (f / "config.json").is_file():
             p.error(f"{f}: not a benchmark folder (no rounds.csv / config.json)")
     folders = [load(f) for f in args.folders]
     if names is not None:
         folders = [replace(f, label=n) for f, n in zip(folders, names)]
+    scenes = {f.benchmark.get("scene") for f in folders}
+    if args.card is not None and len(scenes) != 1:
+        p.error(f"--card needs folders of one scene, got {sorted(map(str, scenes))}")
     rep = report(folders, resamples=args.resamples)
+    if args.card is not None:
+        write_card(args.card, args.section, str(scenes.pop()), card_entry(rep))
     if args.json:
         print(json.dumps(rep, indent=2))
     elif args.markdown:

@@ -169,6 +169,20 @@ def test_compare_reports_rates_cis_and_the_paired_difference(tmp_path, capsys):
     assert "- one − two (2 rounds)" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         compare_main([str(tmp_path / "base"), "--names", "one,two"])
+    # --card: the same figures, in percent, into benchmark.SECTION.SCENE; the rest stays
+    card = tmp_path / "card.json"
+    card.write_text(json.dumps({"name": "m", "benchmark": {"test": {"protocol": "text", "pile": {"x": 1}}}}))
+    with pytest.raises(SystemExit):  # the card's keys come from --names
+        compare_main([str(tmp_path / "base"), "--card", str(card), "--section", "test"])
+    assert compare_main([str(tmp_path / "base"), str(tmp_path / "again"), "--names", "one,two",
+                         "--card", str(card), "--section", "test"]) == 0
+    written = json.loads(card.read_text())
+    assert written["name"] == "m" and written["benchmark"]["test"]["protocol"] == "text"
+    assert written["benchmark"]["test"]["pile"] == {"x": 1}
+    packed = written["benchmark"]["test"]["packed"]
+    assert set(packed) == {"one", "two", "one_minus_two"}
+    assert packed["one"]["gsr"] == round(100 * p["gsr"][0], 1) and "gsr_std" not in packed["one"]  # one run
+    assert packed["one"]["rounds"] == 2 and packed["one_minus_two"]["gsr_ci"] == [0.0, 0.0]
 
 
 def test_an_out_folder_of_other_settings_is_refused(tmp_path):
