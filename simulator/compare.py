@@ -4,7 +4,8 @@ Every folder is one planner's benchmark (its ``config.json``, ``rounds.csv``,
 ``grasps.csv``). Per planner: GSR and DR as mean +- sample std over runs, a bootstrap 95 %
 confidence interval over rounds (rounds resampled with replacement, GSR and DR pooled
 over the resample), and the attempts per outcome (closed on nothing, pregrasp collision,
-slipped, ...; ``no_grasp``: rounds ended with nothing offered). For each pair of folders
+slipped, ...; ``no_grasp``: rounds ended with nothing offered), and the success rate of
+the executed grasps per bin of predicted quality (:func:`calibration`). For each pair of folders
 with the same scenes (same benchmark settings but for the planner's), the per-round
 paired difference: the rounds both ran, resampled together, so that the scene-to-scene
 spread cancels; a CI that excludes zero is a difference the rounds support.
@@ -18,11 +19,12 @@ import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
 
-from .benchmark import AttemptRecord, RoundRecord, _read_rows
+from .benchmark import _NOT_ATTEMPTS, AttemptRecord, RoundRecord, _read_rows
 
 __all__ = ["Folder", "bootstrap_ci", "card_entry", "compare_main", "load", "paired_difference", "report",
            "write_card"]
@@ -104,6 +106,31 @@ def paired_difference(a: Folder, b: Folder, *, resamples: int = 2000, seed: int 
             "dr": float(point[1]), "dr_ci": ci[1].tolist()}
 
 
+#: Quality bins of :func:`calibration` (the detector's threshold is 0.5; most executed
+#: grasps of a trained model lie above 0.95, so the bins are fine there).
+CALIBRATION_BINS = (0.0, 0.5, 0.8, 0.9, 0.95, 0.98, 0.99, 1.0)
+
+
+def calibration(attempts: Sequence[AttemptRecord], bins: Sequence[float] = CALIBRATION_BINS) -> list[dict]:
+    """Success rate of the executed grasps per bin of their predicted quality.
+
+    Each bin ``[lo, hi)`` (the last one closed) lists its attempts and the fraction that
+    succeeded; views and errors (``review``, ``no_grasp``, ``planner_error`` rows) are no
+    attempts. For a well-calibrated network the rate tracks the quality; the baseline's
+    score is no probability, so its bins only rank.
+    """
+    rows = [a for a in attempts if a.outcome not in _NOT_ATTEMPTS]
+    q = np.array([a.quality for a in rows], float)
+    ok = np.array([a.outcome == "success" for a in rows], bool)
+    out = []
+    for i, (lo, hi) in enumerate(pairwise(bins)):
+        m = (q >= lo) & ((q <= hi) if i == len(bins) - 2 else (q < hi))
+        n = int(m.sum())
+        out.append({"lo": float(lo), "hi": float(hi), "attempts": n,
+                    "success": float(ok[m].mean()) if n else float("nan")})
+    return out
+
+
 def _mean_std(values: list[float]) -> tuple[float, float]:
     arr = np.asarray(values, float)
     return float(arr.mean()), float(arr.std(ddof=1)) if arr.size > 1 else 0.0
@@ -127,6 +154,7 @@ def report(folders: Sequence[Folder], *, resamples: int = 2000) -> dict:
             "attempts": int(sum(r.attempts for r in f.rounds)),
             "gsr": _mean_std(gsr), "gsr_ci": ci[0].tolist(), "dr": _mean_std(dr), "dr_ci": ci[1].tolist(),
             "outcomes": dict(sorted(Counter(a.outcome for a in f.attempts).items())),
+            "calibration": calibration(f.attempts),
         })
     pairs = []
     for i in range(len(folders)):
@@ -194,6 +222,11 @@ def _print(rep: dict) -> None:
     print(f"{'planner':40s} " + " ".join(f"{k[:18]:>18}" for k in kinds))
     for p in rep["planners"]:
         print(f"{p['label'][:40]:40s} " + " ".join(f"{p['outcomes'].get(k, 0):18d}" for k in kinds))
+    print("\nsuccess rate by predicted quality (attempts in the bin)")
+    bins = rep["planners"][0]["calibration"] if rep["planners"] else []
+    print(f"{'planner':40s} " + " ".join(f"{_bin(b):>14}" for b in bins))
+    for p in rep["planners"]:
+        print(f"{p['label'][:40]:40s} " + " ".join(f"{_rate(b):>14}" for b in p["calibration"]))
     if rep["pairs"]:
         print("\npaired differences (a - b, percentage points, over the rounds both ran)")
     for e in rep["pairs"]:
@@ -204,6 +237,14 @@ def _print(rep: dict) -> None:
               f"DR {_signed(e['dr'], e['dr_ci'])}")
     if any(e.get("paired") for e in rep["pairs"]):
         print("(* the 95% CI excludes zero)")
+
+
+def _bin(b: dict) -> str:
+    return f"[{b['lo']:g}, {b['hi']:g}{']' if b['hi'] >= 1.0 else ')'}"
+
+
+def _rate(b: dict) -> str:
+    return "-" if not b["attempts"] else f"{100 * b['success']:.1f} ({b['attempts']})"
 
 
 def _signed(v: float, ci: list[float]) -> str:
@@ -225,6 +266,13 @@ def _markdown(rep: dict) -> None:
               f"[{100 * p['gsr_ci'][0]:.1f}, {100 * p['gsr_ci'][1]:.1f}] | {100 * d:.1f} ± {100 * ds:.1f} "
               f"[{100 * p['dr_ci'][0]:.1f}, {100 * p['dr_ci'][1]:.1f}] | {p['attempts']} | "
               + " | ".join(str(p["outcomes"].get(k, 0)) for k in kinds) + " |")
+    if rep["planners"]:
+        bins = rep["planners"][0]["calibration"]
+        print("\nSuccess rate % by predicted quality (attempts in the bin):\n")
+        print("| planner | " + " | ".join(_bin(b) for b in bins) + " |")
+        print("| --- " * (1 + len(bins)) + "|")
+        for p in rep["planners"]:
+            print(f"| {p['label']} | " + " | ".join(_rate(b) for b in p["calibration"]) + " |")
     paired = [e for e in rep["pairs"] if e["paired"]]
     if paired:
         print("\nPaired differences (a − b, percentage points, bootstrap 95 % CI over the rounds both ran; "

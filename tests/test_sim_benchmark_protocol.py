@@ -159,12 +159,19 @@ def test_compare_reports_rates_cis_and_the_paired_difference(tmp_path, capsys):
     rep = json.loads(capsys.readouterr().out)
     p = rep["planners"][0]
     assert p["rounds"] == 2 and p["gsr_ci"][0] <= p["gsr"][0] <= p["gsr_ci"][1]
+    # calibration: every attempt in one quality bin, the rate of each bin a fraction of it
+    bins = p["calibration"]
+    assert sum(b["attempts"] for b in bins) == p["attempts"] > 0
+    assert all(0.0 <= b["success"] <= 1.0 for b in bins if b["attempts"])
+    hits = sum(round(b["success"] * b["attempts"]) for b in bins if b["attempts"])
+    assert hits == p["outcomes"].get("success", 0)
     assert compare_main([str(tmp_path / "base"), str(tmp_path / "again"), "--markdown"]) == 0
     lines = capsys.readouterr().out.splitlines()
     rows = [ln for ln in lines if ln.startswith("| base") or ln.startswith("| again")]
-    assert lines[0].startswith("| planner | runs x rounds |") and len(rows) == 2
+    assert lines[0].startswith("| planner | runs x rounds |") and len(rows) == 4  # rates, calibration
     assert f"| 1 x 2 | {100 * p['gsr'][0]:.1f} ± 0.0" in rows[0]
     assert any(ln.startswith("- base") and "GSR +0.0 [+0.0, +0.0]" in ln for ln in lines)
+    assert any(ln.startswith("| planner | [0, 0.5) | [0.5, 0.8) |") for ln in lines) and "Success rate % by predicted quality" in " ".join(lines)
     assert compare_main([str(tmp_path / "base"), str(tmp_path / "again"), "--markdown", "--names", "one,two"]) == 0
     assert "- one − two (2 rounds)" in capsys.readouterr().out
     with pytest.raises(SystemExit):
