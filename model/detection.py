@@ -323,9 +323,12 @@ class Prepared:
 
 
 @torch.no_grad()
-def predict_coefficients(network: torch.nn.Module, hoods: Neighbourhoods, device: torch.device | str = "cpu") -> Tensor:
-    """One forward pass over all neighbourhoods: ``(P, K)`` coefficients, float32, on CPU."""
-    return predict_coefficients_batch(network, [hoods], device)[0]
+def predict_coefficients(
+    network: torch.nn.Module, hoods: Neighbourhoods, device: torch.device | str = "cpu", *, all_rows: bool = False
+) -> Tensor:
+    """One forward pass over all neighbourhoods: ``(P, K)`` coefficients, float32, on CPU
+    (rows outside the inner balls NaN unless ``all_rows``; see :func:`predict_coefficients_batch`)."""
+    return predict_coefficients_batch(network, [hoods], device, all_rows=all_rows)[0]
 
 
 @torch.no_grad()
@@ -335,11 +338,15 @@ def predict_coefficients_batch(
     device: torch.device | str = "cpu",
     *,
     workers: int = 1,
+    all_rows: bool = False,
 ) -> list[Tensor]:
     """One forward pass over the neighbourhoods of several clouds.
 
     The neighbourhoods are concatenated into one ragged batch (segment ids offset per
     cloud) and the output is split back: ``[(P_i, K)]`` float32 on CPU, one per cloud.
+    Only the inner points' rows are computed (the rows grasps are decoded from): the
+    finest level's last blocks run only where those rows depend on them (the network's
+    ``needed``), and the other rows are NaN; ``all_rows`` computes every row.
     The network treats every neighbourhood on its own, so each cloud's coefficients equal
     those of a pass over that cloud alone up to float rounding (measured: 2e-9).
     ``workers > 1`` (CPU) splits the batch into that many groups of neighbourhoods run in
@@ -350,7 +357,7 @@ def predict_coefficients_batch(
         return []
     sizes = [int(h.points.shape[0]) for h in hoods]
     if len(hoods) == 1:
-        points, normals, batch = hoods[0].points, hoods[0].normals, hoods[0].batch
+        points, normals, batch, inner = hoods[0].points, hoods[0].normals, hoods[0].batch, hoods[0].inner
     else:
         shifts, total = [], 0
         for h in hoods:
@@ -359,12 +366,14 @@ def predict_coefficients_batch(
         points = torch.cat([h.points for h in hoods])
         normals = torch.cat([h.normals for h in hoods])
         batch = torch.cat([h.batch + s for h, s in zip(hoods, shifts)])
+        inner = torch.cat([h.inner for h in hoods])
     was_training = network.training
     network.eval()
     try:
         out = forward_in_groups(
             network, points.to(device), normals.to(device), batch.to(device),
             workers if torch.device(device).type == "cpu" else 1,
+            needed=None if all_rows else inner.to(device),
         )
     finally:
         network.train(was_training)

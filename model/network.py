@@ -21,6 +21,11 @@ Structure (all sizes from :class:`NetworkConfig`):
   with ``skip_merge="scaled_sum"`` every down output is a skip, merged into the up
   path's targets as ``(h + skip) / sqrt(3)``, :class:`NetworkConfig`);
   output: RMS norm and one attention block with one output channel.
+- ``needed`` rows (:meth:`GraspQualityNet.forward`): when only some output rows are used
+  (the detector's inner points, training's labelled contacts), the finest level's up path
+  and the output block run only where those rows depend on them (:func:`needed_plan`);
+  the rest of the U-Net is unchanged. For ``cpu-l2m2`` at k = 10 that is a third fewer
+  edges evaluated.
 
 Ragged batches cost no padding: every op is over the concatenated points/edges.
 """
@@ -44,10 +49,18 @@ from .nn import (
     TransformerBlock,
     build_edge_set,
     drop_degenerate,
+    edges_into,
     reverse_edges,
 )
 
-__all__ = ["DEFAULT_EDGE_CHUNK", "GPU_EDGE_CHUNK", "Graph", "GraspQualityNet", "configure_cpu_allocator"]
+__all__ = [
+    "DEFAULT_EDGE_CHUNK",
+    "GPU_EDGE_CHUNK",
+    "Graph",
+    "GraspQualityNet",
+    "configure_cpu_allocator",
+    "needed_plan",
+]
 
 #: Edges per chunk of the attention on CPU (a run-time knob: results do not depend on it).
 #: Measured for the ``l3m2`` training step on 2 cores: 1,024 and 2,048 edges were 25% and 9%
@@ -211,20 +224,36 @@ class GraspQualityNet(nn.Module):
         return Graph(positions, batches, samples, within, down, up, num_segments)
 
     # ------------------------------------------------------------------ forward
-    def forward(self, points: Tensor, normals: Tensor, batch: Tensor | None = None) -> Tensor:
-        """``(P, 3), (P, 3), (P,) -> (P, (lmax + 1) ** 2)``; see the module doc."""
+    #: :meth:`forward` takes ``needed`` (callers such as the detector check this).
+    accepts_needed = True
+
+    def forward(
+        self, points: Tensor, normals: Tensor, batch: Tensor | None = None, *, needed: Tensor | None = None
+    ) -> Tensor:
+        """``(P, 3), (P, 3), (P,) -> (P, (lmax + 1) ** 2)``; see the module doc.
+
+        ``needed``: optional ``(P,)`` bool, the rows whose output is used (the detector's
+        inner points). The last blocks of the finest level then run only where those
+        rows depend on them; the needed rows equal those of a full pass up to float
+        rounding, and the other rows are NaN.
+        """
         if batch is None:
             batch = torch.zeros(points.shape[0], dtype=torch.long, device=points.device)
         num_segments = int(batch[-1]) + 1 if batch.numel() else 0
         points = _segment_mean_centre(points, batch, num_segments)
         graph = self.build_graph(points, batch, num_segments)
-        return self.forward_graph(graph, points, normals)
+        return self.forward_graph(graph, points, normals, needed=needed)
 
-    def forward_graph(self, graph: Graph, points: Tensor, normals: Tensor) -> Tensor:
-        """The network on a prebuilt :class:`Graph` (``points`` centred as when it was built)."""
+    def forward_graph(
+        self, graph: Graph, points: Tensor, normals: Tensor, *, needed: Tensor | None = None
+    ) -> Tensor:
+        """The network on a prebuilt :class:`Graph` (``points`` centred as when it was built);
+        ``needed`` as in :meth:`forward`."""
         c = self.config
         top = c.num_levels - 1
         s = graph.num_segments
+        if needed is not None:
+            needed = _check_needed(needed, points.shape[0])
         h = self.embedding(points, normals)
         skips: list[list[Tensor]] = []  # per level, the output of every down block
         for i in range(c.num_levels):
@@ -240,6 +269,8 @@ class GraspQualityNet(nn.Module):
         merged = c.skip_merge == "scaled_sum"
         for i in range(top, -1, -1):
             blocks, level, b = list(self.up[i]), skips[i], graph.batches[i]
+            if i == 0 and needed is not None and top > 0:
+                return self._finest_up_needed(graph, h, level, blocks, needed)
             if i < top:
                 h = blocks.pop(0)(h, level.pop() if merged else level[-1], graph.up[i + 1], b, s)
             elif merged:  # the reference's middle blocks, then the first merge
@@ -251,7 +282,35 @@ class GraspQualityNet(nn.Module):
                 target = (h + level.pop()) / _SQRT3 if merged else h
                 h = blk(h, target, graph.within[i], b, s)
         n = self.output_norm(h)
-        return self.output(n, n, graph.within[0])[..., 0]
+        out = self.output(n, n, graph.within[0])[..., 0]
+        if needed is not None:  # one level only: nothing to skip
+            out = out.masked_fill(~needed[:, None], float("nan"))
+        return out
+
+    def _finest_up_needed(
+        self, graph: Graph, h: Tensor, level: list[Tensor], blocks: list[TransformerBlock], needed: Tensor
+    ) -> Tensor:
+        """The finest level's up path and the output block, computed only on the rows the
+        ``needed`` rows depend on (:func:`needed_plan`). Features of rows outside a block's
+        targets are never read (kept as zeros)."""
+        s, b = graph.num_segments, graph.batches[0]
+        merged = self.config.skip_merge == "scaled_sum"
+        plan = needed_plan(graph, needed, len(blocks) - 1)
+        (up_rows, up_edges), within, (rows, out_edges) = plan[0], plan[1:-1], plan[-1]
+        first = blocks.pop(0)
+        skip = level.pop() if merged else level[-1]
+        full = h.new_zeros(b.shape[0], *h.shape[1:])
+        full[up_rows] = first(h, skip[up_rows], up_edges, b[up_rows], s)
+        h = full
+        for blk, (r, e) in zip(blocks, within):
+            target = (h[r] + level.pop()[r]) / _SQRT3 if merged else h[r]
+            full = h.new_zeros(h.shape)
+            full[r] = blk(h, target, e, b[r], s)
+            h = full
+        n = self.output_norm(h)
+        out = h.new_full((h.shape[0], self.layout.num_coefficients), float("nan"))
+        out[rows] = self.output(n, n[rows], out_edges)[..., 0]
+        return out
 
     def set_edge_dtype(self, dtype: torch.dtype | None) -> GraspQualityNet:
         """Run the per-edge computation of every attention block in ``dtype`` (``None``: input dtype).
@@ -296,8 +355,9 @@ class GraspQualityNet(nn.Module):
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
-    def flops(self, graph: Graph) -> int:
-        """Forward matmul FLOPs on ``graph`` (counted analytically; see the notes)."""
+    def flops(self, graph: Graph, needed: Tensor | None = None) -> int:
+        """Forward matmul FLOPs on ``graph`` (counted analytically; see the notes), with
+        ``needed`` as in :meth:`forward`."""
         c = self.config
         top = c.num_levels - 1
         n = [int(p.shape[0]) for p in graph.positions]
@@ -307,6 +367,15 @@ class GraspQualityNet(nn.Module):
             if i > 0:
                 total += blocks.pop(0).flops(graph.down[i].num_edges, n[i])
             total += sum(b.flops(graph.within[i].num_edges, n[i]) for b in blocks)
+        if needed is not None and top > 0:
+            for i in range(top, 0, -1):
+                blocks = list(self.up[i])
+                if i < top:
+                    total += blocks.pop(0).flops(graph.up[i + 1].num_edges, n[i])
+                total += sum(b.flops(graph.within[i].num_edges, n[i]) for b in blocks)
+            plan = needed_plan(graph, _check_needed(needed, n[0]), len(self.up[0]) - 1)
+            blocks = [*self.up[0], self.output]
+            return total + sum(blk.flops(e.num_edges, int(r.shape[0])) for blk, (r, e) in zip(blocks, plan))
         for i in range(top, -1, -1):
             blocks = list(self.up[i])
             if i < top:
@@ -317,6 +386,33 @@ class GraspQualityNet(nn.Module):
     def extra_repr(self) -> str:
         c = self.config
         return f"lmax={c.lmax}, mmax={c.mmax}, channels={c.sphere_channels}, levels={c.num_levels}"
+
+
+def needed_plan(graph: Graph, needed: Tensor, num_within: int) -> list[tuple[Tensor, EdgeSet]]:
+    """Where the finest level's up path must run for the ``needed`` rows of the output.
+
+    ``num_within``: the finest level's up-path blocks after its up-sampling block. Returns
+    ``(targets, edges)`` per block, in order: the up-sampling block (edges from level 1),
+    the ``num_within`` blocks, the output block; ``targets`` are sorted level-0 rows and
+    ``edges`` the edges into them (:func:`~orbitgrasp.model.nn.edges_into`). Going back
+    from the output, a block on the within-level edges needs its input at its targets and
+    at their sources, so the sets grow by one hop per block.
+    """
+    rows = needed.nonzero().flatten()
+    plan = []
+    for _ in range(num_within + 1):
+        e = edges_into(graph.within[0], rows)
+        plan.append((rows, e))
+        rows = torch.unique(torch.cat([rows, e.src]))  # sorted
+    plan.append((rows, edges_into(graph.up[1], rows)))
+    plan.reverse()
+    return plan
+
+
+def _check_needed(needed: Tensor, num_points: int) -> Tensor:
+    if needed.dtype != torch.bool or needed.shape != (num_points,):
+        raise ValueError(f"needed must be a ({num_points},) bool tensor, got {tuple(needed.shape)} {needed.dtype}")
+    return needed
 
 
 def _radius_by_segment(

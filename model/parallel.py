@@ -98,29 +98,44 @@ def segment_groups(offsets: list[int], groups: int) -> list[tuple[int, int]]:
 
 
 def forward_in_groups(
-    network: torch.nn.Module, points: Tensor, normals: Tensor, batch: Tensor, workers: int
+    network: torch.nn.Module,
+    points: Tensor,
+    normals: Tensor,
+    batch: Tensor,
+    workers: int,
+    *,
+    needed: Tensor | None = None,
 ) -> Tensor:
     """``network(points, normals, batch)`` computed as up to ``workers`` groups of whole
     segments in parallel threads: ``(P, 3), (P, 3), (P,) sorted int64 -> (P, K)``.
 
+    ``needed``: optional ``(P,)`` bool of the rows whose output is used, passed on (cut
+    per group) to a network with ``accepts_needed`` (:class:`~orbitgrasp.model.network.GraspQualityNet`:
+    the other rows are NaN); other networks compute every row.
     With ``workers <= 1`` or a single segment it is one plain call. An exception in any
     group is raised here once every group has stopped.
     """
+    if needed is not None and not getattr(network, "accepts_needed", False):
+        needed = None
+
+    def call(p: Tensor, n: Tensor, b: Tensor, m: Tensor | None) -> Tensor:
+        return network(p, n, b) if m is None else network(p, n, b, needed=m)
+
     num_segments = int(batch[-1]) + 1 if batch.numel() else 0
     if workers <= 1 or num_segments <= 1:
-        return network(points, normals, batch)
+        return call(points, normals, batch, needed)
     from .cloud import segment_offsets  # here: the cloud stages import this module
 
     offsets = segment_offsets(batch, num_segments).tolist()
     ranges = [r for r in segment_groups(offsets, workers) if offsets[r[1]] > offsets[r[0]]]
     if len(ranges) <= 1:
-        return network(points, normals, batch)
+        return call(points, normals, batch, needed)
 
     grad = torch.is_grad_enabled()
 
     def task(r: tuple[int, int]) -> Tensor:
         a, b = offsets[r[0]], offsets[r[1]]
         with torch.set_grad_enabled(grad):  # grad mode is per thread: carry the caller's
-            return network(points[a:b], normals[a:b], batch[a:b] - r[0])
+            return call(points[a:b], normals[a:b], batch[a:b] - r[0], None if needed is None else needed[a:b])
 
     return torch.cat(map_in_threads(task, ranges, len(ranges), "forward"))

@@ -336,3 +336,69 @@ def test_checkpointing_gives_the_same_gradients():
         grads.append({k: v.grad.clone() for k, v in net.named_parameters()})
     for k in grads[0]:
         torch.testing.assert_close(grads[1][k], grads[0][k], atol=1e-10, rtol=1e-8)
+
+
+# --------------------------------------------------------------------------- needed rows
+def _needed(p: torch.Tensor, fraction: float = 0.25, seed: int = 3) -> torch.Tensor:
+    return torch.rand(p.shape[0], generator=torch.Generator().manual_seed(seed)) < fraction
+
+
+@pytest.mark.parametrize(
+    "config",
+    [
+        SMALL,  # one block per level: the finest level's up-sampling block, then the output
+        SMALL.replace(blocks_up=(3, 2, 1)),  # within-level blocks after it: the sets grow per hop
+        SMALL.replace(blocks_down=(2, 2, 1), blocks_up=(2, 2, 1), skip_merge="scaled_sum"),
+        SMALL.replace(fps_ratios=(1.0,), radii=(0.015,), max_neighbors=(8,), blocks_down=(1,), blocks_up=(1,)),
+    ],
+    ids=["one-block", "within-blocks", "scaled-sum", "one-level"],
+)
+def test_needed_rows_equal_the_full_pass_and_the_rest_are_nan(config):
+    net = _net(config)
+    p, n, b = _inputs(k=3, points=100)
+    needed = _needed(p)
+    full = net(p, n, b)
+    part = net(p, n, b, needed=needed)
+    assert part.shape == full.shape
+    assert part[~needed].isnan().all() and not part[needed].isnan().any()
+    torch.testing.assert_close(part[needed], full[needed], atol=1e-12, rtol=1e-10)
+    every = net(p, n, b, needed=torch.ones_like(needed))
+    torch.testing.assert_close(every, full, atol=1e-12, rtol=1e-10)
+    none = net(p, n, b, needed=torch.zeros_like(needed))
+    assert none.shape == full.shape and none.isnan().all()
+
+
+def test_needed_rows_give_the_same_gradients():
+    cfg = SMALL.replace(attention_dropout=0.0, projection_dropout=0.0, drop_path=0.0, blocks_up=(2, 1, 1))
+    p, n, b = _inputs(k=2, points=100)
+    needed = _needed(p, 0.1)
+    weights = torch.randn(p.shape[0], (cfg.lmax + 1) ** 2, dtype=p.dtype, generator=torch.Generator().manual_seed(4))
+    grads = []
+    for mask in (None, needed):
+        net = _net(cfg).train()
+        out = net(p, n, b) if mask is None else net(p, n, b, needed=mask)
+        (out[needed] * weights[needed]).sum().backward()
+        grads.append({k: v.grad.clone() for k, v in net.named_parameters() if v.grad is not None})
+    assert grads[0].keys() == grads[1].keys()
+    for k in grads[0]:
+        torch.testing.assert_close(grads[1][k], grads[0][k], atol=1e-10, rtol=1e-8)
+
+
+def test_needed_rows_are_equivariant():
+    net = _net(SMALL)
+    p, n, b = _inputs(k=2, points=100)
+    needed = _needed(p)
+    assert_equivariant(
+        lambda pp, nn_: net(pp, nn_, b, needed=needed)[needed],
+        [(p, POINTS), (n, VECTORS)],
+        sh_rep(SMALL.lmax),
+    )
+
+
+def test_needed_must_be_a_bool_row_mask():
+    net = _net(SMALL)
+    p, n, b = _inputs(k=1, points=60)
+    with pytest.raises(ValueError, match="needed must be"):
+        net(p, n, b, needed=torch.ones(p.shape[0] - 1, dtype=torch.bool))
+    with pytest.raises(ValueError, match="needed must be"):
+        net(p, n, b, needed=torch.ones(p.shape[0], dtype=torch.long))

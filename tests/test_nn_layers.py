@@ -24,6 +24,7 @@ from orbitgrasp.model.nn import (
     build_edge_set,
     drop_degenerate,
     edge_wigner,
+    edges_into,
 )
 from orbitgrasp.model.so3 import sh_dim, spherical_harmonics
 from orbitgrasp.model.testing import INVARIANT, POINTS, VECTORS, assert_equivariant, sh_rep
@@ -531,3 +532,21 @@ def test_compact_radial_weights_match_the_expanded_ones_with_exact_gradients() -
     # +m and -m rows share their weights: the expanded map repeats each compact row
     assert sorted(set(lay.radial_rows)) == list(range(lay.radial_size))
     assert len(lay.radial_rows) == lay.num_kept
+
+
+def test_edges_into_keeps_every_incoming_edge_of_the_targets_in_order():
+    gen = torch.Generator().manual_seed(0)
+    pos = torch.rand(30, 3, generator=gen, dtype=torch.float64)
+    dst = torch.sort(torch.randint(0, 30, (200,), generator=gen)).values
+    src = torch.randint(0, 30, (200,), generator=gen)
+    keep = src != dst
+    edges = build_edge_set(src[keep], dst[keep], pos, pos, 2.0, EdgeLayout(2, 2), 16)
+    targets = torch.tensor([2, 3, 11, 29])
+    sub = edges_into(edges, targets)
+    assert sub.num_dst == 4 and sub.num_src == 30 and not sub.shared
+    for t, row in enumerate(targets.tolist()):
+        m = edges.dst == row
+        assert torch.equal(sub.src[sub.dst == t], edges.src[m])
+        assert torch.equal(sub.vectors[sub.dst == t], edges.vectors[m])
+    assert torch.equal(sub.dst, torch.sort(sub.dst).values)  # still sorted by target
+    assert sub.num_edges == int(torch.isin(edges.dst, targets).sum())

@@ -62,7 +62,9 @@ def test_one_forward_over_several_clouds_equals_separate_forwards(network, cloud
     for h, m in zip(hoods, merged):
         alone = predict_coefficients(network, h)
         assert m.shape == alone.shape
-        torch.testing.assert_close(m, alone, atol=1e-6, rtol=1e-5)
+        # only the inner points' rows are computed, the rest are NaN
+        assert torch.equal(m.isnan().any(1), ~h.inner) and not m[h.inner].isnan().any()
+        torch.testing.assert_close(m, alone, atol=1e-6, rtol=1e-5, equal_nan=True)
     assert predict_coefficients_batch(network, []) == []
 
 
@@ -216,7 +218,9 @@ def test_groups_give_the_whole_pass_up_to_rounding(network, hoods, workers):
         torch.set_num_threads(threads)
     assert grouped.shape == whole.shape
     torch.testing.assert_close(grouped, whole, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(by_batch, whole, atol=1e-5, rtol=1e-5)
+    inner = hoods.inner
+    assert by_batch[~inner].isnan().all()  # rows outside the inner balls are not computed
+    torch.testing.assert_close(by_batch[inner], whole[inner], atol=1e-5, rtol=1e-5)
 
 
 def test_groups_run_in_separate_threads_and_keep_the_grad_mode(hoods):

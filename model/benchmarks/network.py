@@ -31,10 +31,10 @@ from collections.abc import Callable
 
 import torch
 
-from ..cloud import PreprocessConfig, farthest_point_sampling, knn, preprocess
+from ..cloud import NeighbourhoodConfig, PreprocessConfig, farthest_point_sampling, knn, preprocess
 from ..config import DEFAULT_PRESET, PRESETS, get_preset
 from ..cpu import PRECISIONS, cpu_info, fast_bf16, matmul_roofline, resolve_precision
-from ..network import GraspQualityNet, configure_cpu_allocator
+from ..network import GraspQualityNet, configure_cpu_allocator, needed_plan
 from ..parallel import forward_in_groups
 from ..synthetic import TABLE_HEIGHT, synthetic_depth_scene
 
@@ -78,22 +78,28 @@ def synthetic_scene(seed: int = 0, *, dtype: torch.dtype = torch.float32):
 
 
 def synthetic_neighbourhoods(
-    k: int, points: int = 800, *, seed: int = 0, dtype: torch.dtype = torch.float32
+    k: int, points: int = 800, *, seed: int = 0, dtype: torch.dtype = torch.float32, with_inner: bool = False
 ):
     """``k`` neighbourhoods of ``points`` points each as a ragged batch.
 
     Centres: FPS over the object points (above the table) of :func:`synthetic_scene`;
     each neighbourhood: the ``points`` nearest scene points, mean-centred. Returns
-    ``(points (k * points, 3), normals, batch (k * points,))``.
+    ``(points (k * points, 3), normals, batch (k * points,))``, and with ``with_inner``
+    also ``inner (k * points,)`` bool: the points within the detector's inner radius of
+    their centre (:class:`~orbitgrasp.model.cloud.NeighbourhoodConfig`), the rows the
+    detector decodes grasps from.
     """
     p, n = synthetic_scene(seed, dtype=dtype)
     obj = p[:, 2] > TABLE_HEIGHT + 0.005
     centres = p[obj][farthest_point_sampling(p[obj], k)]
-    idx, _ = knn(centres, p, points)
+    idx, dist = knn(centres, p, points)
     pp = p[idx]  # (k, points, 3)
     pp = pp - pp.mean(dim=1, keepdim=True)
     batch = torch.arange(k).repeat_interleave(points)
-    return pp.reshape(-1, 3), n[idx].reshape(-1, 3), batch
+    out = (pp.reshape(-1, 3), n[idx].reshape(-1, 3), batch)
+    if with_inner:
+        out = (*out, (dist <= NeighbourhoodConfig().inner_radius).reshape(-1))
+    return out
 
 
 # --------------------------------------------------------------------------- measuring
@@ -150,24 +156,35 @@ def measure(
     backward: bool,
     recompute: bool | str = True,
     forward_workers: int = 1,
+    rows: str = "inner",
 ) -> dict:
     """One benchmark record (the keys of ``--json``). ``forward_workers > 1`` times the
     forward as that many groups of neighbourhoods in parallel threads
-    (:func:`~orbitgrasp.model.parallel.forward_in_groups`, as the service runs it)."""
+    (:func:`~orbitgrasp.model.parallel.forward_in_groups`, as the service runs it).
+    ``rows``: ``"inner"`` computes the output rows the detector uses (the points within
+    the inner radius of each centre, the network's ``needed``), ``"all"`` every row; the
+    FLOPs and edges are those of the pass that runs."""
+    if rows not in ("inner", "all"):
+        raise ValueError(f"rows must be 'inner' or 'all', got {rows!r}")
     dev = torch.device(device)
     torch.manual_seed(0)
     model = GraspQualityNet(get_preset(preset)).to(dev)
     edge_dtype = torch.bfloat16 if dtype == "bf16" else None
     model.set_edge_dtype(edge_dtype)
-    p, n, b = (t.to(dev) for t in synthetic_neighbourhoods(k, points))
+    p, n, b, inner = (t.to(dev) for t in synthetic_neighbourhoods(k, points, with_inner=True))
+    needed = inner if rows == "inner" else None
     model.eval()
     with torch.no_grad():
-        graph = model.build_graph(p, b, k)
-        flops = model.flops(graph)
+        graph = model.build_graph(p, b, k)  # the neighbourhoods are centred already
+        flops = model.flops(graph, needed)
         edges = graph.edge_counts(model.config)["total"]
+        if needed is not None and len(graph.positions) > 1:
+            full_tail = graph.within[0].num_edges * len(model.up[0]) + graph.up[1].num_edges
+            plan = needed_plan(graph, needed, len(model.up[0]) - 1)
+            edges += sum(e.num_edges for _, e in plan) - full_tail
 
         def infer():
-            return forward_in_groups(model, p, n, b, forward_workers)
+            return forward_in_groups(model, p, n, b, forward_workers, needed=needed)
 
         fwd, peak_fwd = _timed(infer, dev, repeat)
     rec = {
@@ -186,6 +203,8 @@ def measure(
         **_roofline_fields(flops / fwd / 1e9, dtype, device),
         "threads": torch.get_num_threads(),
         "forward_workers": forward_workers,
+        "rows": rows,
+        "needed_fraction": float(inner.float().mean()) if needed is not None else 1.0,
         "cpu": cpu_info().describe(),
     }
     if backward and forward_workers == 1:
@@ -195,7 +214,7 @@ def measure(
 
         def step():
             model.zero_grad(set_to_none=True)
-            out = model(p, n, b)
+            out = model(p, n, b) if needed is None else model(p, n, b, needed=needed)[needed]
             out.square().mean().backward()
 
         rec["forward_backward_s"], rec["peak_mem_train_mb"] = _timed(step, dev, repeat)
@@ -373,6 +392,13 @@ def _parser() -> argparse.ArgumentParser:
         "then measured on this many threads; no training step)",
     )
     ap.add_argument(
+        "--rows",
+        choices=["inner", "all"],
+        default="inner",
+        help="output rows computed: 'inner' (default), the points within the inner radius of "
+        "each centre, as the detector runs it; 'all', every point",
+    )
+    ap.add_argument(
         "--repeat", type=int, default=3, help="timed calls per measurement (best is reported)"
     )
     ap.add_argument(
@@ -503,6 +529,7 @@ def main(argv: list[str] | None = None) -> int:
                 backward=not args.no_backward and (k == 1 or args.k is not None),
                 recompute=args.recompute,
                 forward_workers=args.forward_workers,
+                rows=args.rows,
             )
             if args.json:
                 print(json.dumps(rec))
@@ -514,7 +541,7 @@ def main(argv: list[str] | None = None) -> int:
                     else "-"
                 )
                 print(
-                    f"{name:10s} k={k:<3d} params={rec['params'] / 1e6:.2f}M edges={rec['edges']} "
+                    f"{name:10s} k={k:<3d} params={rec['params'] / 1e6:.2f}M rows={rec['rows']} edges={rec['edges']} "
                     f"fwd={rec['forward_s']:.3f} s {rec['flops_forward'] / 1e9:.1f} GFLOP "
                     f"({rec['gflops_per_s']:.0f} GFLOP/s, {100 * rec['roofline_frac']:.0f}% of the {args.dtype} "
                     f"roofline) peak={rec['peak_mem_mb']:.0f} MB  fwd+bwd={fbs}"

@@ -12,7 +12,7 @@ from ._block import TransformerBlock
 from ._drop import DropPath, EquivariantDropout, dropout_generator
 from ._embedding import PointEmbedding
 from ._ffn import GridFeedForward
-from ._graph import EdgeSet, build_edge_set, drop_degenerate, reverse_edges
+from ._graph import EdgeSet, build_edge_set, drop_degenerate, edges_into, reverse_edges
 from ._grid import S2Grid, exact_grid_shape
 from ._layout import EdgeLayout, edge_wigner
 from ._linear import SO3Linear
@@ -42,6 +42,7 @@ __all__ = [
     "drop_degenerate",
     "dropout_generator",
     "edge_wigner",
+    "edges_into",
     "exact_grid_shape",
     "grid_activation",
     "reverse_edges",

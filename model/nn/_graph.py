@@ -30,7 +30,14 @@ from torch import Tensor
 
 from ._layout import EdgeLayout, edge_wigner
 
-__all__ = ["EdgeSet", "PaddedEdges", "build_edge_set", "drop_degenerate", "reverse_edges"]
+__all__ = [
+    "EdgeSet",
+    "PaddedEdges",
+    "build_edge_set",
+    "drop_degenerate",
+    "edges_into",
+    "reverse_edges",
+]
 
 #: Edges shorter than this fraction of the level radius count as zero-length.
 DEGENERATE_FRACTION = 1e-6
@@ -203,4 +210,30 @@ def reverse_edges(edges: EdgeSet, pos_src: Tensor, pos_dst: Tensor, radius: floa
         edges.layout,
         edges.chunk_size,
         shared=edges.shared,
+    )
+
+
+def edges_into(edges: EdgeSet, targets: Tensor) -> EdgeSet:
+    """The edges of ``edges`` whose target is in ``targets``, for a block computed only there.
+
+    ``targets``: sorted, distinct int64 rows of the target set (``(T,)``). The result's
+    targets are renumbered ``0..T-1`` in that order (row ``t`` is ``targets[t]``); its
+    sources keep their rows. Each target keeps all its incoming edges in their order, so
+    a block on the result gives, up to float rounding, the rows ``targets`` of the block
+    on ``edges``. It is used by one block (``shared=False``: Wigner rows per chunk).
+    """
+    remap = torch.full((edges.num_dst,), -1, dtype=torch.long, device=edges.dst.device)
+    remap[targets] = torch.arange(targets.shape[0], device=targets.device)
+    new_dst = remap[edges.dst]
+    keep = new_dst >= 0
+    return EdgeSet(
+        src=edges.src[keep],
+        dst=new_dst[keep],
+        num_src=edges.num_src,
+        num_dst=int(targets.shape[0]),
+        vectors=edges.vectors[keep],
+        length=edges.length[keep],
+        layout=edges.layout,
+        chunk_size=edges.chunk_size,
+        shared=False,
     )

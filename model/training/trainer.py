@@ -28,6 +28,7 @@ far (model selection on the validation scenes, never on benchmark objects).
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import logging
 import math
@@ -134,16 +135,20 @@ def example_logits(
     normals = torch.cat([e.normals for e in examples]).to(device)
     sizes = [len(e.points) for e in examples]
     batch = torch.repeat_interleave(torch.arange(len(examples), device=device), torch.tensor(sizes, device=device))
+    starts = [0, *itertools.accumulate(sizes)][:-1]
+    rows = [start + e.rows.to(device) for e, start in zip(examples, starts)]
+    # only the labelled rows are computed: the finest level's last blocks run where they depend
+    needed = torch.zeros(points.shape[0], dtype=torch.bool, device=device)
+    needed[torch.cat(rows)] = True
     use_amp = amp and device.type == "cuda"
     with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp):
-        coeffs = model(points, normals, batch)
+        coeffs = model(points, normals, batch, needed=needed)
     coeffs = coeffs.float()
-    logits, labels, start = [], [], 0
-    for e, size in zip(examples, sizes):
-        c = coeffs[start + e.rows.to(device)]  # (G, K)
+    logits, labels = [], []
+    for e, r in zip(examples, rows):
+        c = coeffs[r]  # (G, K)
         logits.append(orbit_logits(c, e.approaches.to(device)[:, None, :]).squeeze(1))
         labels.append(e.labels.to(device))
-        start += size
     return logits, labels
 
 
