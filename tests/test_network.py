@@ -402,3 +402,15 @@ def test_needed_must_be_a_bool_row_mask():
         net(p, n, b, needed=torch.ones(p.shape[0] - 1, dtype=torch.bool))
     with pytest.raises(ValueError, match="needed must be"):
         net(p, n, b, needed=torch.ones(p.shape[0], dtype=torch.long))
+
+
+def test_bench_rows_inner_times_the_detectors_rows_and_counts_less_work(capsys):
+    args = ["--preset", "tiny", "--k", "2", "--repeat", "1", "--json", "--no-backward", "--dtype", "fp32"]
+    recs = {}
+    for rows in ("inner", "all"):
+        assert bench_main([*args, "--rows", rows]) == 0
+        recs[rows] = json.loads(capsys.readouterr().out.splitlines()[-1])
+    inner, full = recs["inner"], recs["all"]
+    assert inner["rows"] == "inner" and full["rows"] == "all" and full["needed_fraction"] == 1.0
+    assert 0 < inner["needed_fraction"] < 1  # 800-point neighbourhoods reach past the inner radius
+    assert inner["edges"] < full["edges"] and inner["flops_forward"] < full["flops_forward"]
