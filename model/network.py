@@ -22,10 +22,9 @@ Structure (all sizes from :class:`NetworkConfig`):
   path's targets as ``(h + skip) / sqrt(3)``, :class:`NetworkConfig`);
   output: RMS norm and one attention block with one output channel.
 - ``needed`` rows (:meth:`GraspQualityNet.forward`): when only some output rows are used
-  (the detector's inner points, training's labelled contacts), the finest level's up path
-  and the output block run only where those rows depend on them (:func:`needed_plan`);
-  the rest of the U-Net is unchanged. For ``cpu-l2m2`` at k = 10 that is a third fewer
-  edges evaluated.
+  (the detector's inner points, training's labelled contacts), the up path and the output
+  block run only where those rows depend on them (:func:`needed_plan`); the down path
+  runs whole. For ``cpu-l2m2`` at k = 10 that is 144k edges evaluated instead of 235k.
 
 Ragged batches cost no padding: every op is over the concatenated points/edges.
 """
@@ -58,6 +57,7 @@ __all__ = [
     "GPU_EDGE_CHUNK",
     "Graph",
     "GraspQualityNet",
+    "NeededPlan",
     "configure_cpu_allocator",
     "needed_plan",
 ]
@@ -83,16 +83,18 @@ class Graph:
     up: list[EdgeSet | None]  # up[i]: level i -> level i - 1
     num_segments: int
 
-    def edge_counts(self, config: NetworkConfig) -> dict[str, int]:
-        """Edges evaluated per attention block kind, and in total over the network."""
-        total = 0
+    def edge_counts(self, config: NetworkConfig, plan: NeededPlan | None = None) -> dict[str, int]:
+        """Edges evaluated per attention block kind, and in total over the network (with
+        ``plan``: by a pass on some output rows, :func:`needed_plan`)."""
+        down = up = 0
         for i in range(config.num_levels):
-            n_down = config.blocks_down[i] - (1 if i > 0 else 0)
-            n_up = config.blocks_up[i] - (1 if i < config.num_levels - 1 else 0)
-            total += (n_down + n_up) * self.within[i].num_edges
+            down += (config.blocks_down[i] - (1 if i > 0 else 0)) * self.within[i].num_edges
+            up += (config.blocks_up[i] - (1 if i < config.num_levels - 1 else 0)) * self.within[i].num_edges
             if i > 0:
-                total += self.down[i].num_edges + self.up[i].num_edges
-        total += self.within[0].num_edges  # output block
+                down += self.down[i].num_edges
+                up += self.up[i].num_edges
+        up += self.within[0].num_edges  # output block
+        total = down + (up if plan is None else plan.num_edges())
         return {"total": total, **{f"within{i}": e.num_edges for i, e in enumerate(self.within)}}
 
 
@@ -233,9 +235,9 @@ class GraspQualityNet(nn.Module):
         """``(P, 3), (P, 3), (P,) -> (P, (lmax + 1) ** 2)``; see the module doc.
 
         ``needed``: optional ``(P,)`` bool, the rows whose output is used (the detector's
-        inner points). The last blocks of the finest level then run only where those
-        rows depend on them; the needed rows equal those of a full pass up to float
-        rounding, and the other rows are NaN.
+        inner points). The up path then runs only where those rows depend on them; the
+        needed rows equal those of a full pass up to float rounding, and the other rows
+        are NaN.
         """
         if batch is None:
             batch = torch.zeros(points.shape[0], dtype=torch.long, device=points.device)
@@ -266,11 +268,11 @@ class GraspQualityNet(nn.Module):
                 h = blk(h, h, graph.within[i], graph.batches[i], s)
                 outputs.append(h)
             skips.append(outputs or [h])
+        if needed is not None:
+            return self._up_needed(graph, h, skips, needed)
         merged = c.skip_merge == "scaled_sum"
         for i in range(top, -1, -1):
             blocks, level, b = list(self.up[i]), skips[i], graph.batches[i]
-            if i == 0 and needed is not None and top > 0:
-                return self._finest_up_needed(graph, h, level, blocks, needed)
             if i < top:
                 h = blocks.pop(0)(h, level.pop() if merged else level[-1], graph.up[i + 1], b, s)
             elif merged:  # the reference's middle blocks, then the first merge
@@ -282,34 +284,40 @@ class GraspQualityNet(nn.Module):
                 target = (h + level.pop()) / _SQRT3 if merged else h
                 h = blk(h, target, graph.within[i], b, s)
         n = self.output_norm(h)
-        out = self.output(n, n, graph.within[0])[..., 0]
-        if needed is not None:  # one level only: nothing to skip
-            out = out.masked_fill(~needed[:, None], float("nan"))
-        return out
+        return self.output(n, n, graph.within[0])[..., 0]
 
-    def _finest_up_needed(
-        self, graph: Graph, h: Tensor, level: list[Tensor], blocks: list[TransformerBlock], needed: Tensor
-    ) -> Tensor:
-        """The finest level's up path and the output block, computed only on the rows the
-        ``needed`` rows depend on (:func:`needed_plan`). Features of rows outside a block's
-        targets are never read (kept as zeros)."""
-        s, b = graph.num_segments, graph.batches[0]
-        merged = self.config.skip_merge == "scaled_sum"
-        plan = needed_plan(graph, needed, len(blocks) - 1)
-        (up_rows, up_edges), within, (rows, out_edges) = plan[0], plan[1:-1], plan[-1]
-        first = blocks.pop(0)
-        skip = level.pop() if merged else level[-1]
-        full = h.new_zeros(b.shape[0], *h.shape[1:])
-        full[up_rows] = first(h, skip[up_rows], up_edges, b[up_rows], s)
-        h = full
-        for blk, (r, e) in zip(blocks, within):
-            target = (h[r] + level.pop()[r]) / _SQRT3 if merged else h[r]
-            full = h.new_zeros(h.shape)
-            full[r] = blk(h, target, e, b[r], s)
-            h = full
+    def _up_needed(self, graph: Graph, h: Tensor, skips: list[list[Tensor]], needed: Tensor) -> Tensor:
+        """The up path and the output block of :meth:`forward_graph`, each block computed
+        only on the rows the ``needed`` rows depend on (:func:`needed_plan`). Features of
+        rows outside a block's targets are never read (kept as zeros)."""
+        c, s = self.config, graph.num_segments
+        top = c.num_levels - 1
+        merged = c.skip_merge == "scaled_sum"
+        plan = needed_plan(graph, needed, c)
+
+        def run(blk: TransformerBlock, i: int, j: int, x_src: Tensor, target: Tensor) -> Tensor:
+            rows, edges = plan.up[i][j]
+            out = x_src.new_zeros(graph.positions[i].shape[0], *x_src.shape[1:])
+            out[rows] = blk(x_src, target[rows], edges, graph.batches[i][rows], s)
+            return out
+
+        for i in range(top, -1, -1):
+            blocks, level = list(self.up[i]), skips[i]
+            first = 0
+            if i < top:
+                h = run(blocks[0], i, 0, h, level.pop() if merged else level[-1])
+                first = 1
+            elif merged:  # the reference's middle blocks, then the first merge
+                first = c.blocks_down[top]
+                for j in range(first):
+                    h = run(blocks[j], i, j, h, h)
+                h = (h + level.pop()) / _SQRT3
+            for j in range(first, len(blocks)):
+                h = run(blocks[j], i, j, h, (h + level.pop()) / _SQRT3 if merged else h)
+        rows, edges = plan.output
         n = self.output_norm(h)
         out = h.new_full((h.shape[0], self.layout.num_coefficients), float("nan"))
-        out[rows] = self.output(n, n[rows], out_edges)[..., 0]
+        out[rows] = self.output(n, n[rows], edges)[..., 0]
         return out
 
     def set_edge_dtype(self, dtype: torch.dtype | None) -> GraspQualityNet:
@@ -367,15 +375,12 @@ class GraspQualityNet(nn.Module):
             if i > 0:
                 total += blocks.pop(0).flops(graph.down[i].num_edges, n[i])
             total += sum(b.flops(graph.within[i].num_edges, n[i]) for b in blocks)
-        if needed is not None and top > 0:
-            for i in range(top, 0, -1):
-                blocks = list(self.up[i])
-                if i < top:
-                    total += blocks.pop(0).flops(graph.up[i + 1].num_edges, n[i])
-                total += sum(b.flops(graph.within[i].num_edges, n[i]) for b in blocks)
-            plan = needed_plan(graph, _check_needed(needed, n[0]), len(self.up[0]) - 1)
-            blocks = [*self.up[0], self.output]
-            return total + sum(blk.flops(e.num_edges, int(r.shape[0])) for blk, (r, e) in zip(blocks, plan))
+        if needed is not None:
+            plan = needed_plan(graph, _check_needed(needed, n[0]), c)
+            for i in range(c.num_levels):
+                total += sum(blk.flops(e.num_edges, int(r.shape[0])) for blk, (r, e) in zip(self.up[i], plan.up[i]))
+            r, e = plan.output
+            return total + self.output.flops(e.num_edges, int(r.shape[0]))
         for i in range(top, -1, -1):
             blocks = list(self.up[i])
             if i < top:
@@ -388,25 +393,51 @@ class GraspQualityNet(nn.Module):
         return f"lmax={c.lmax}, mmax={c.mmax}, channels={c.sphere_channels}, levels={c.num_levels}"
 
 
-def needed_plan(graph: Graph, needed: Tensor, num_within: int) -> list[tuple[Tensor, EdgeSet]]:
-    """Where the finest level's up path must run for the ``needed`` rows of the output.
+@dataclass
+class NeededPlan:
+    """Where the up path runs for some rows of the output (:func:`needed_plan`).
 
-    ``num_within``: the finest level's up-path blocks after its up-sampling block. Returns
-    ``(targets, edges)`` per block, in order: the up-sampling block (edges from level 1),
-    the ``num_within`` blocks, the output block; ``targets`` are sorted level-0 rows and
-    ``edges`` the edges into them (:func:`~orbitgrasp.model.nn.edges_into`). Going back
-    from the output, a block on the within-level edges needs its input at its targets and
-    at their sources, so the sets grow by one hop per block.
+    ``up[i][j]``: ``(targets, edges)`` of block ``j`` of level ``i``'s up path, in the order
+    the blocks run; ``output``: those of the output block. ``targets`` are sorted rows of
+    the level, ``edges`` the edges into them (:func:`~orbitgrasp.model.nn.edges_into`).
     """
-    rows = needed.nonzero().flatten()
-    plan = []
-    for _ in range(num_within + 1):
-        e = edges_into(graph.within[0], rows)
-        plan.append((rows, e))
-        rows = torch.unique(torch.cat([rows, e.src]))  # sorted
-    plan.append((rows, edges_into(graph.up[1], rows)))
-    plan.reverse()
-    return plan
+
+    up: list[list[tuple[Tensor, EdgeSet]]]
+    output: tuple[Tensor, EdgeSet]
+
+    def num_edges(self) -> int:
+        """Edges the up path and the output block evaluate."""
+        return self.output[1].num_edges + sum(e.num_edges for level in self.up for _, e in level)
+
+
+def needed_plan(graph: Graph, needed: Tensor, config: NetworkConfig) -> NeededPlan:
+    """The rows each up-path block must compute for the ``needed`` level-0 rows of the output.
+
+    Going back from the output block: a block on a level's own edges needs its input at
+    its targets and at their sources (one hop further); an up-sampling block (from level
+    ``i + 1`` to ``i``) needs level ``i + 1`` only at its edges' sources, its targets' skip
+    features coming from the down path, which runs whole. The merges of ``scaled_sum``
+    are per row and add no dependency.
+    """
+    top = config.num_levels - 1
+
+    def back(edges: EdgeSet, rows: Tensor) -> tuple[tuple[Tensor, EdgeSet], Tensor]:
+        e = edges_into(edges, rows)
+        return (rows, e), torch.unique(torch.cat([rows, e.src]))  # sorted
+
+    output, rows = back(graph.within[0], needed.nonzero().flatten())
+    up: list[list[tuple[Tensor, EdgeSet]]] = []
+    for i in range(config.num_levels):
+        first = 1 if i < top else 0  # the up-sampling block, then blocks on the level's edges
+        entries: list = [None] * config.blocks_up[i]
+        for j in range(config.blocks_up[i] - 1, first - 1, -1):
+            entries[j], rows = back(graph.within[i], rows)
+        if i < top:
+            e = edges_into(graph.up[i + 1], rows)
+            entries[0] = (rows, e)
+            rows = torch.unique(e.src)  # rows of level i + 1
+        up.append(entries)
+    return NeededPlan(up, output)
 
 
 def _check_needed(needed: Tensor, num_points: int) -> Tensor:

@@ -177,11 +177,8 @@ def measure(
     with torch.no_grad():
         graph = model.build_graph(p, b, k)  # the neighbourhoods are centred already
         flops = model.flops(graph, needed)
-        edges = graph.edge_counts(model.config)["total"]
-        if needed is not None and len(graph.positions) > 1:
-            full_tail = graph.within[0].num_edges * len(model.up[0]) + graph.up[1].num_edges
-            plan = needed_plan(graph, needed, len(model.up[0]) - 1)
-            edges += sum(e.num_edges for _, e in plan) - full_tail
+        plan = None if needed is None else needed_plan(graph, needed, model.config)
+        edges = graph.edge_counts(model.config, plan)["total"]
 
         def infer():
             return forward_in_groups(model, p, n, b, forward_workers, needed=needed)
