@@ -368,14 +368,15 @@ def test_needed_rows_equal_the_full_pass_and_the_rest_are_nan(config):
     assert none.shape == full.shape and none.isnan().all()
 
 
-def test_needed_rows_give_the_same_gradients():
+@pytest.mark.parametrize("recompute", ["none", "all"])
+def test_needed_rows_give_the_same_gradients(recompute):
     cfg = SMALL.replace(attention_dropout=0.0, projection_dropout=0.0, drop_path=0.0, blocks_up=(2, 1, 1))
     p, n, b = _inputs(k=2, points=100)
     needed = _needed(p, 0.1)
     weights = torch.randn(p.shape[0], (cfg.lmax + 1) ** 2, dtype=p.dtype, generator=torch.Generator().manual_seed(4))
     grads = []
     for mask in (None, needed):
-        net = _net(cfg).train()
+        net = _net(cfg).train().set_checkpointing(recompute)
         out = net(p, n, b) if mask is None else net(p, n, b, needed=mask)
         (out[needed] * weights[needed]).sum().backward()
         grads.append({k: v.grad.clone() for k, v in net.named_parameters() if v.grad is not None})
