@@ -345,8 +345,8 @@ def predict_coefficients_batch(
     The neighbourhoods are concatenated into one ragged batch (segment ids offset per
     cloud) and the output is split back: ``[(P_i, K)]`` float32 on CPU, one per cloud.
     Only the inner points' rows are computed (the rows grasps are decoded from): the
-    finest level's last blocks run only where those rows depend on them (the network's
-    ``needed``), and the other rows are NaN; ``all_rows`` computes every row.
+    network's up path runs only where those rows depend on them (its ``needed``), and
+    the other rows are NaN; ``all_rows`` computes every row.
     The network treats every neighbourhood on its own, so each cloud's coefficients equal
     those of a pass over that cloud alone up to float rounding (measured: 2e-9).
     ``workers > 1`` (CPU) splits the batch into that many groups of neighbourhoods run in

@@ -268,54 +268,36 @@ class GraspQualityNet(nn.Module):
                 h = blk(h, h, graph.within[i], graph.batches[i], s)
                 outputs.append(h)
             skips.append(outputs or [h])
-        if needed is not None:
-            return self._up_needed(graph, h, skips, needed)
+        plan = None if needed is None else needed_plan(graph, needed, c)
         merged = c.skip_merge == "scaled_sum"
-        for i in range(top, -1, -1):
-            blocks, level, b = list(self.up[i]), skips[i], graph.batches[i]
-            if i < top:
-                h = blocks.pop(0)(h, level.pop() if merged else level[-1], graph.up[i + 1], b, s)
-            elif merged:  # the reference's middle blocks, then the first merge
-                for blk in blocks[: c.blocks_down[top]]:
-                    h = blk(h, h, graph.within[i], b, s)
-                blocks = blocks[c.blocks_down[top] :]
-                h = (h + level.pop()) / _SQRT3
-            for blk in blocks:
-                target = (h + level.pop()) / _SQRT3 if merged else h
-                h = blk(h, target, graph.within[i], b, s)
-        n = self.output_norm(h)
-        return self.output(n, n, graph.within[0])[..., 0]
 
-    def _up_needed(self, graph: Graph, h: Tensor, skips: list[list[Tensor]], needed: Tensor) -> Tensor:
-        """The up path and the output block of :meth:`forward_graph`, each block computed
-        only on the rows the ``needed`` rows depend on (:func:`needed_plan`). Features of
-        rows outside a block's targets are never read (kept as zeros)."""
-        c, s = self.config, graph.num_segments
-        top = c.num_levels - 1
-        merged = c.skip_merge == "scaled_sum"
-        plan = needed_plan(graph, needed, c)
-
-        def run(blk: TransformerBlock, i: int, j: int, x_src: Tensor, target: Tensor) -> Tensor:
-            rows, edges = plan.up[i][j]
+        def run(blk: TransformerBlock, i: int, j: int, x_src: Tensor, target: Tensor, edges: EdgeSet) -> Tensor:
+            """Block ``j`` of level ``i``'s up path; with a plan only on its rows (the other
+            rows are zeros, never read)."""
+            if plan is None:
+                return blk(x_src, target, edges, graph.batches[i], s)
+            rows, sub = plan.up[i][j]
             out = x_src.new_zeros(graph.positions[i].shape[0], *x_src.shape[1:])
-            out[rows] = blk(x_src, target[rows], edges, graph.batches[i][rows], s)
+            out[rows] = blk(x_src, target[rows], sub, graph.batches[i][rows], s)
             return out
 
         for i in range(top, -1, -1):
             blocks, level = list(self.up[i]), skips[i]
             first = 0
             if i < top:
-                h = run(blocks[0], i, 0, h, level.pop() if merged else level[-1])
+                h = run(blocks[0], i, 0, h, level.pop() if merged else level[-1], graph.up[i + 1])
                 first = 1
             elif merged:  # the reference's middle blocks, then the first merge
                 first = c.blocks_down[top]
                 for j in range(first):
-                    h = run(blocks[j], i, j, h, h)
+                    h = run(blocks[j], i, j, h, h, graph.within[i])
                 h = (h + level.pop()) / _SQRT3
             for j in range(first, len(blocks)):
-                h = run(blocks[j], i, j, h, (h + level.pop()) / _SQRT3 if merged else h)
-        rows, edges = plan.output
+                h = run(blocks[j], i, j, h, (h + level.pop()) / _SQRT3 if merged else h, graph.within[i])
         n = self.output_norm(h)
+        if plan is None:
+            return self.output(n, n, graph.within[0])[..., 0]
+        rows, edges = plan.output
         out = h.new_full((h.shape[0], self.layout.num_coefficients), float("nan"))
         out[rows] = self.output(n, n[rows], edges)[..., 0]
         return out
@@ -363,9 +345,9 @@ class GraspQualityNet(nn.Module):
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
 
-    def flops(self, graph: Graph, needed: Tensor | None = None) -> int:
+    def flops(self, graph: Graph, plan: NeededPlan | None = None) -> int:
         """Forward matmul FLOPs on ``graph`` (counted analytically; see the notes), with
-        ``needed`` as in :meth:`forward`."""
+        ``plan``: of a pass on some output rows (:func:`needed_plan`)."""
         c = self.config
         top = c.num_levels - 1
         n = [int(p.shape[0]) for p in graph.positions]
@@ -375,8 +357,7 @@ class GraspQualityNet(nn.Module):
             if i > 0:
                 total += blocks.pop(0).flops(graph.down[i].num_edges, n[i])
             total += sum(b.flops(graph.within[i].num_edges, n[i]) for b in blocks)
-        if needed is not None:
-            plan = needed_plan(graph, _check_needed(needed, n[0]), c)
+        if plan is not None:
             for i in range(c.num_levels):
                 total += sum(blk.flops(e.num_edges, int(r.shape[0])) for blk, (r, e) in zip(self.up[i], plan.up[i]))
             r, e = plan.output

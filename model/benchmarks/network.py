@@ -176,8 +176,8 @@ def measure(
     model.eval()
     with torch.no_grad():
         graph = model.build_graph(p, b, k)  # the neighbourhoods are centred already
-        flops = model.flops(graph, needed)
         plan = None if needed is None else needed_plan(graph, needed, model.config)
+        flops = model.flops(graph, plan)
         edges = graph.edge_counts(model.config, plan)["total"]
 
         def infer():
