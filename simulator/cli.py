@@ -322,7 +322,8 @@ def prepare_main(argv: Sequence[str] | None = None) -> int:
         description="Rebuild the observed clouds of datagen shards from their scene specs into one "
         "training bundle (.npz) that training reads without the simulator.",
     )
-    p.add_argument("--data", type=Path, nargs="+", required=True, help="datagen output folders")
+    p.add_argument("--data", type=Path, nargs="+", required=True,
+                   help="datagen output folders, or bundles (.npz) of an earlier run to add to as they are")
     p.add_argument("--out", type=Path, required=True, help="bundle file to write (.npz)")
     p.add_argument("--objects", type=Path, default=None, help="object root the data was generated with")
     p.add_argument("--no-progress", action="store_true")

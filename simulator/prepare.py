@@ -159,32 +159,46 @@ def _bundle_of_shard(
 def prepare_bundle(
     datasets: list[Path], out: Path, *, objects_root: Path | None = None, progress: bool = True
 ) -> TrainingBundle:
-    """Rebuild every scene of the shards in ``datasets`` (dataset folders) into one bundle at ``out``.
+    """Rebuild every scene of the shards in ``datasets`` into one bundle at ``out``.
+
+    Each entry of ``datasets`` is a dataset folder (its shards are rebuilt) or a bundle
+    ``.npz`` written by an earlier run (taken as it is, so that adding a dataset rebuilds
+    only the new one); the result is their concatenation in the order given, the same
+    bundle as one run over all the folders.
 
     Raises:
-        FileNotFoundError: no shards.
+        FileNotFoundError: no shards and no bundle.
         ValueError: labels for two grippers, or no scene left once the checks have run.
     """
-    shards = [(d, p) for d in datasets for p in sorted(Path(d).glob("shard-*.npz"))]
-    if not shards:
+    bundles = {Path(d): TrainingBundle.load(d) for d in datasets if Path(d).suffix == ".npz"}
+    folders = [Path(d) for d in datasets if Path(d) not in bundles]
+    shards = {d: sorted(d.glob("shard-*.npz")) for d in folders}
+    if not bundles and not any(shards.values()):
         raise FileNotFoundError(f"no shards in {', '.join(map(str, datasets))}")
     from tqdm import tqdm
 
-    jobs = {Path(d): _job_config(Path(d)) for d in datasets}
+    jobs = {d: _job_config(d) for d in folders}
     grippers = {c.get("gripper", "panda") for c in jobs.values()}
+    grippers |= {s.get("gripper", "panda") for b in bundles.values() for s in b.scenes}
     if len(grippers) > 1:
         raise ValueError(f"the datasets label grasps for different grippers ({', '.join(sorted(grippers))}): "
                          "a model learns one hand's grasp quality, bundle them separately")
     parts, skipped, dropped = [], 0, 0
-    with World() as world:
-        for d, p in tqdm(shards, desc="rebuild clouds", unit="shard", disable=not progress):
-            job = jobs[Path(d)]
-            b, s, n = _bundle_of_shard(world, p, objects_root, job.get("objects"),
-                                       source=f"{Path(d).name}/{p.name}", gripper=job.get("gripper", "panda"))
-            skipped += s
-            dropped += n
-            if b is not None:
-                parts.append(b)
+    bar = tqdm(total=sum(map(len, shards.values())), desc="rebuild clouds", unit="shard", disable=not progress)
+    with World() as world, bar:
+        for d in map(Path, datasets):
+            if d in bundles:
+                parts.append(bundles[d])
+                continue
+            job = jobs[d]
+            for p in shards[d]:
+                b, s, n = _bundle_of_shard(world, p, objects_root, job.get("objects"),
+                                           source=f"{d.name}/{p.name}", gripper=job.get("gripper", "panda"))
+                skipped += s
+                dropped += n
+                if b is not None:
+                    parts.append(b)
+                bar.update()
     if not parts:
         raise ValueError(f"no scene of {', '.join(map(str, datasets))} left to bundle ({skipped} skipped)")
     bundle = TrainingBundle.concatenate(parts)

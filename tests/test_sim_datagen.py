@@ -200,6 +200,11 @@ def test_prepared_bundle_rebuilds_every_cloud_from_its_spec(tmp_path: Path) -> N
     np.testing.assert_allclose(contacts, recs.point, atol=1e-6)
     assert bundle.num_scenes == back.num_scenes
     assert {s["gripper"] for s in back.scenes} == {config.gripper}
+    # A bundle given instead of a folder is taken as it is: adding a dataset to a bundle gives
+    # the bundle of one run over both folders.
+    grown = prepare_bundle([tmp_path / "bundle.npz", tmp_path / "data"], tmp_path / "grown.npz", progress=False)
+    assert grown.fingerprint() == TrainingBundle.concatenate([back, back]).fingerprint()
+    assert TrainingBundle.load(tmp_path / "grown.npz").fingerprint() == grown.fingerprint()
 
 
 def test_prepare_leaves_out_labels_off_the_rebuilt_cloud(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
