@@ -80,6 +80,27 @@ def test_examples_are_object_centred_neighbourhoods(bundle: TrainingBundle) -> N
         assert (e.normals[e.rows] * e.approaches).sum(1).abs().max() < 1e-4
 
 
+def test_a_grown_bundle_with_the_split_prefix_keeps_the_earlier_held_out_scenes() -> None:
+    """344 scenes split as before, 96 added after them: the held-out scenes of the 344 stay
+    held out and nothing trained on stays in training; the added ones are split on their own."""
+    old_train, old_val = split_scenes(344, 0.1, seed=0)
+    train, val = split_scenes(440, 0.1, seed=0, prefix=344)
+    np.testing.assert_array_equal(val[val < 344], old_val)
+    np.testing.assert_array_equal(train[train < 344], old_train)
+    add_train, add_val = split_scenes(96, 0.1, seed=0)
+    np.testing.assert_array_equal(val[val >= 344], add_val + 344)
+    np.testing.assert_array_equal(train[train >= 344], add_train + 344)
+    assert not set(train) & set(val) and len(train) + len(val) == 440
+    # without a prefix the same bundle mixes them (the reason for the option)
+    _, mixed = split_scenes(440, 0.1, seed=0)
+    assert set(mixed[mixed < 344]) != set(old_val)
+    same_train, same_val = split_scenes(344, 0.1, seed=0, prefix=344)
+    np.testing.assert_array_equal(same_train, old_train)
+    np.testing.assert_array_equal(same_val, old_val)
+    with pytest.raises(ValueError, match="split prefix"):
+        split_scenes(10, 0.1, seed=0, prefix=11)
+
+
 def test_balanced_bce_weighs_the_classes_equally() -> None:
     logits = torch.tensor([2.0, -1.0, -1.0, -1.0])
     labels = torch.tensor([1.0, 0.0, 0.0, 0.0])

@@ -15,6 +15,9 @@ from .trainer import TrainConfig
 
 __all__ = ["evaluate_main", "evaluate_parser", "main", "parser"]
 
+_SPLIT_PREFIX = ("split the first N scenes as a bundle of N scenes, the rest on their own: a bundle grown "
+                 "from an earlier one (prepare --data OLD.npz NEW) then holds out what a run on OLD held out")
+
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -32,6 +35,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--weight-decay", type=float, default=d.weight_decay)
     p.add_argument("--warmup-steps", type=int, default=d.warmup_steps)
     p.add_argument("--val-fraction", type=float, default=d.val_fraction)
+    p.add_argument("--split-prefix", type=int, default=None, metavar="N", help=_SPLIT_PREFIX)
     p.add_argument("--val-every", type=int, default=d.val_every)
     p.add_argument("--log-every", type=int, default=d.log_every)
     p.add_argument("--checkpoint-minutes", type=float, default=d.checkpoint_minutes)
@@ -108,6 +112,7 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("weights", type=Path, nargs="+", help="weights files (.safetensors)")
     p.add_argument("--val-fraction", type=float, default=d.val_fraction)
     p.add_argument("--seed", type=int, default=d.seed, help="the training run's seed (it picks the scenes)")
+    p.add_argument("--split-prefix", type=int, default=None, metavar="N", help=_SPLIT_PREFIX)
     p.add_argument("--targets", choices=["feasible", "all"], default=d.targets)
     p.add_argument("--threads", type=int, default=None, help="CPU threads for torch (default: torch's)")
     p.add_argument("--json", action="store_true", help="one JSON object instead of a table")
@@ -128,7 +133,8 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     bundle = TrainingBundle.load(args.data)
-    examples = held_out_examples(bundle, val_fraction=args.val_fraction, seed=args.seed, targets=args.targets)
+    examples = held_out_examples(bundle, val_fraction=args.val_fraction, seed=args.seed, targets=args.targets,
+                                 split_prefix=args.split_prefix)
     if not examples:
         print(f"{args.data}: no held-out grasps with --val-fraction {args.val_fraction}", file=sys.stderr)
         return 1

@@ -53,8 +53,24 @@ class Example:
         return int(self.labels.sum())
 
 
-def split_scenes(num_scenes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Scene indices ``(train, val)``: a seeded split by scene, so no scene is in both."""
+def split_scenes(
+    num_scenes: int, val_fraction: float, seed: int, *, prefix: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Scene indices ``(train, val)``: a seeded split by scene, so no scene is in both.
+
+    ``prefix``: the first ``prefix`` scenes are split as a bundle of ``prefix`` scenes
+    would be, and the scenes after them on their own (the same fraction and seed), so a
+    bundle grown from an earlier one (``orbitgrasp prepare --data OLD.npz NEW_FOLDER``)
+    holds out the scenes that a run on the earlier one held out, and none it trained on.
+    """
+    if prefix is not None:
+        if not 0 < prefix <= num_scenes:
+            raise ValueError(f"split prefix must be in 1..{num_scenes} (the bundle's scenes), got {prefix}")
+        head = split_scenes(prefix, val_fraction, seed)
+        if prefix == num_scenes:
+            return head
+        tail = [part + prefix for part in split_scenes(num_scenes - prefix, val_fraction, seed)]
+        return np.concatenate([head[0], tail[0]]), np.concatenate([head[1], tail[1]])
     order = np.random.default_rng(seed).permutation(num_scenes)
     n_val = round(val_fraction * num_scenes) if num_scenes > 1 else 0
     n_val = min(max(n_val, 1 if val_fraction > 0 and num_scenes > 1 else 0), num_scenes - 1)

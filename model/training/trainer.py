@@ -74,6 +74,9 @@ class TrainConfig:
     final_lr_fraction: float = 0.01
     grad_clip: float = 1.0
     val_fraction: float = 0.1
+    # the first split_prefix scenes are split as a bundle of that many scenes, the rest on
+    # their own (split_scenes): a bundle grown from an earlier one keeps its held-out scenes
+    split_prefix: int | None = None
     val_every: int = 200
     log_every: int = 10
     checkpoint_minutes: float = 5.0
@@ -183,21 +186,26 @@ def evaluate(
 
 
 def _split(
-    bundle: TrainingBundle, val_fraction: float, seed: int, targets: str
+    bundle: TrainingBundle, val_fraction: float, seed: int, targets: str, prefix: int | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """``(train scenes, held-out scenes, grasp mask or None)`` of a run with these settings."""
     if targets not in ("feasible", "all"):
         raise ValueError(f"targets must be 'feasible' or 'all', got {targets!r}")
     use = feasible_mask(bundle) if targets == "feasible" else None
-    return (*split_scenes(bundle.num_scenes, val_fraction, seed), use)
+    return (*split_scenes(bundle.num_scenes, val_fraction, seed, prefix=prefix), use)
 
 
 def held_out_examples(
-    bundle: TrainingBundle, *, val_fraction: float = 0.1, seed: int = 0, targets: str = "feasible"
+    bundle: TrainingBundle,
+    *,
+    val_fraction: float = 0.1,
+    seed: int = 0,
+    targets: str = "feasible",
+    split_prefix: int | None = None,
 ) -> list[Example]:
     """The validation examples a :class:`Trainer` with these settings holds out of ``bundle``
     (the same scenes and grasps), to score other weights on them."""
-    _, val_scenes, use = _split(bundle, val_fraction, seed, targets)
+    _, val_scenes, use = _split(bundle, val_fraction, seed, targets, split_prefix)
     return build_examples(bundle, val_scenes, grasps=use)
 
 
@@ -244,7 +252,8 @@ class Trainer:
             raise ValueError(f"edge_dtype must be one of {', '.join(PRECISIONS)}, got {config.edge_dtype!r}")
         #: the edge precision this run uses ("auto" resolved on this machine)
         self.edge_precision = resolve_precision(config.edge_dtype, self.device)
-        train_scenes, val_scenes, use = _split(bundle, config.val_fraction, config.seed, config.targets)
+        train_scenes, val_scenes, use = _split(bundle, config.val_fraction, config.seed, config.targets,
+                                               config.split_prefix)
         self.train_examples = build_examples(bundle, train_scenes, grasps=use)
         self.val_examples = build_examples(bundle, val_scenes, grasps=use)
         if not self.train_examples:
