@@ -171,6 +171,12 @@ def test_evaluate_scores_weights_on_the_run_s_held_out_grasps(tmp_path: Path, bu
         assert set(got) == set(expected)
         for key, value in expected.items():
             assert got[key] == pytest.approx(value, rel=1e-6, abs=1e-9), key
+    # --by-kind adds a row per scene kind; "all" is the plain figure
+    assert cli_main([*argv, "--by-kind"]) == 0
+    by_kind = json.loads(capsys.readouterr().out)
+    assert by_kind["examples_by_kind"] == {"all": len(held_out), "synthetic": len(held_out)}
+    assert by_kind["results"][str(weights[0])]["all"] == out["results"][str(weights[0])]
+    assert by_kind["results"][str(weights[0])]["synthetic"] == out["results"][str(weights[0])]
     # another seed holds out other scenes: other figures
     assert cli_main([*argv, "--seed", "1"]) == 0
     other = json.loads(capsys.readouterr().out)["results"][str(weights[0])]

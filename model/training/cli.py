@@ -115,6 +115,8 @@ def evaluate_parser() -> argparse.ArgumentParser:
     p.add_argument("--split-prefix", type=int, default=None, metavar="N", help=_SPLIT_PREFIX)
     p.add_argument("--targets", choices=["feasible", "all"], default=d.targets)
     p.add_argument("--threads", type=int, default=None, help="CPU threads for torch (default: torch's)")
+    p.add_argument("--by-kind", action="store_true",
+                   help="also score the held-out scenes of each kind (pile, packed) on their own")
     p.add_argument("--json", action="store_true", help="one JSON object instead of a table")
     return p
 
@@ -139,19 +141,26 @@ def evaluate_main(argv: Sequence[str] | None = None) -> int:
         print(f"{args.data}: no held-out grasps with --val-fraction {args.val_fraction}", file=sys.stderr)
         return 1
     grasps = int(sum(len(e.labels) for e in examples))
-    results = {}
+    groups = {"all": examples}
+    if args.by_kind:
+        for e in examples:
+            groups.setdefault(str(bundle.scenes[e.scene].get("kind", "?")), []).append(e)
+    results: dict[str, dict[str, dict[str, float]]] = {}
     for path in args.weights:
         model, _ = load_weights(path)
-        results[str(path)] = evaluate(model, examples, torch.device("cpu"))
+        results[str(path)] = {name: evaluate(model, group, torch.device("cpu")) for name, group in groups.items()}
     if args.json:
+        sizes = {name: len(group) for name, group in groups.items()}
+        flat = {p: (r["all"] if not args.by_kind else r) for p, r in results.items()}
         print(json.dumps({"data": str(args.data), "examples": len(examples), "grasps": grasps,
-                          "results": results}, indent=2))
+                          **({"examples_by_kind": sizes} if args.by_kind else {}), "results": flat}, indent=2))
         return 0
-    rate = next(iter(results.values()))["val_positive_rate"]
+    rate = next(iter(results.values()))["all"]["val_positive_rate"]
     print(f"{args.data}: {len(examples)} held-out neighbourhoods, {grasps} grasps, positive rate {rate:.3f}")
-    print("| weights | AP | balanced accuracy | accuracy | loss |")
-    print("| --- | --- | --- | --- | --- |")
-    for path, r in results.items():
-        print(f"| {path} | {r['val_ap']:.3f} | {r['val_balanced_accuracy']:.3f} | {r['val_accuracy']:.3f} "
-              f"| {r['val_loss']:.3f} |")
+    print("| weights | scenes | neighbourhoods | AP | balanced accuracy | accuracy | loss |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for path, by_group in results.items():
+        for name, r in by_group.items():
+            print(f"| {path} | {name} | {len(groups[name])} | {r['val_ap']:.3f} | {r['val_balanced_accuracy']:.3f} "
+                  f"| {r['val_accuracy']:.3f} | {r['val_loss']:.3f} |")
     return 0
