@@ -209,13 +209,18 @@ def _pct(x: float) -> str:
     return f"{100 * x:5.1f}"
 
 
+def _std(std: float, runs: int, width: int = 0) -> str:
+    """A sample std over runs in percent, or a dash for one run (where it is undefined)."""
+    return f"{100 * std:.1f}".rjust(width) if runs > 1 else "–".rjust(width)
+
+
 def _print(rep: dict) -> None:
     print(f"{'planner':40s} {'runs':>4} {'rounds':>6} {'GSR % (±std)':>14} {'95% CI':>13} "
           f"{'DR % (±std)':>14} {'95% CI':>13}")
     for p in rep["planners"]:
         (g, gs), (d, ds) = p["gsr"], p["dr"]
-        print(f"{p['label'][:40]:40s} {p['runs']:4d} {p['rounds']:6d} {_pct(g)} ± {_pct(gs).strip():>5} "
-              f"[{_pct(p['gsr_ci'][0])},{_pct(p['gsr_ci'][1])}] {_pct(d)} ± {_pct(ds).strip():>5} "
+        print(f"{p['label'][:40]:40s} {p['runs']:4d} {p['rounds']:6d} {_pct(g)} ± {_std(gs, p['runs'], 5)} "
+              f"[{_pct(p['gsr_ci'][0])},{_pct(p['gsr_ci'][1])}] {_pct(d)} ± {_std(ds, p['runs'], 5)} "
               f"[{_pct(p['dr_ci'][0])},{_pct(p['dr_ci'][1])}]")
     kinds = sorted({k for p in rep["planners"] for k in p["outcomes"]})
     print("\nattempts per outcome")
@@ -262,8 +267,8 @@ def _markdown(rep: dict) -> None:
     for p in rep["planners"]:
         (g, gs), (d, ds) = p["gsr"], p["dr"]
         per_run = p["rounds"] // max(p["runs"], 1)
-        print(f"| {p['label']} | {p['runs']} x {per_run} | {100 * g:.1f} ± {100 * gs:.1f} "
-              f"[{100 * p['gsr_ci'][0]:.1f}, {100 * p['gsr_ci'][1]:.1f}] | {100 * d:.1f} ± {100 * ds:.1f} "
+        print(f"| {p['label']} | {p['runs']} x {per_run} | {100 * g:.1f} ± {_std(gs, p['runs'])} "
+              f"[{100 * p['gsr_ci'][0]:.1f}, {100 * p['gsr_ci'][1]:.1f}] | {100 * d:.1f} ± {_std(ds, p['runs'])} "
               f"[{100 * p['dr_ci'][0]:.1f}, {100 * p['dr_ci'][1]:.1f}] | {p['attempts']} | "
               + " | ".join(str(p["outcomes"].get(k, 0)) for k in kinds) + " |")
     if rep["planners"]:

@@ -169,7 +169,7 @@ def test_compare_reports_rates_cis_and_the_paired_difference(tmp_path, capsys):
     lines = capsys.readouterr().out.splitlines()
     rows = [ln for ln in lines if ln.startswith("| base") or ln.startswith("| again")]
     assert lines[0].startswith("| planner | runs x rounds |") and len(rows) == 4  # rates, calibration
-    assert f"| 1 x 2 | {100 * p['gsr'][0]:.1f} ± 0.0" in rows[0]
+    assert f"| 1 x 2 | {100 * p['gsr'][0]:.1f} ± – [" in rows[0]  # no std over one run
     assert any(ln.startswith("- base") and "GSR +0.0 [+0.0, +0.0]" in ln for ln in lines)
     assert any(ln.startswith("| planner | [0, 0.5) | [0.5, 0.8) |") for ln in lines) and "Success rate % by predicted quality" in " ".join(lines)
     assert compare_main([str(tmp_path / "base"), str(tmp_path / "again"), "--markdown", "--names", "one,two"]) == 0
