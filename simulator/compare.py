@@ -6,9 +6,12 @@ confidence interval over rounds (rounds resampled with replacement, GSR and DR p
 over the resample), and the attempts per outcome (closed on nothing, pregrasp collision,
 slipped, ...; ``no_grasp``: rounds ended with nothing offered), and the success rate of
 the executed grasps per bin of predicted quality (:func:`calibration`). For each pair of folders
-with the same scenes (same benchmark settings but for the planner's), the per-round
-paired difference: the rounds both ran, resampled together, so that the scene-to-scene
-spread cancels; a CI that excludes zero is a difference the rounds support.
+with the same scenes (the same scene settings; the planner, and the perception settings
+``view``, ``noise_std``, ``camera`` and ``protocol``, may differ), the per-round paired
+difference: the rounds both ran, resampled together, so that the scene-to-scene spread
+cancels; a CI that excludes zero is a difference the rounds support. Where a perception
+setting differs, the report names it (``differs`` in ``--json``): the difference is then
+what that setting is worth on the same scenes (``--view multi`` against single).
 """
 
 from __future__ import annotations
@@ -29,10 +32,14 @@ from .benchmark import _NOT_ATTEMPTS, AttemptRecord, RoundRecord, _read_rows
 __all__ = ["Folder", "bootstrap_ci", "card_entry", "compare_main", "load", "paired_difference", "report",
            "write_card"]
 
-#: Benchmark settings that must agree for two folders' rounds to be the same scenes and
-#: first views (the gripper and the planner may differ: they are what is compared).
-_PAIRED_KEYS = ("scene", "view", "seed", "split", "objects", "objects_per_round", "noise_std", "camera",
-                "protocol", "render_revision")
+#: Benchmark settings that must agree for two folders' rounds to be the same scenes (the
+#: scene stream of a round depends on nothing else: ``orbitgrasp.simulator.benchmark.round_rng``).
+_SCENE_KEYS = ("scene", "seed", "split", "objects", "objects_per_round", "render_revision")
+#: The perception settings: where these agree too, the rounds also share their first views
+#: (the gripper and the planner may differ: they are what is compared). Where only these
+#: differ the rounds are still paired by scene, and the difference is what the perception
+#: setting is worth (multi-view against single view, one protocol against the other).
+_PERCEPTION_KEYS = ("view", "noise_std", "camera", "protocol")
 
 
 @dataclass
@@ -137,7 +144,20 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
 
 
 def _paired(a: Folder, b: Folder) -> bool:
-    return all(a.benchmark.get(k) == b.benchmark.get(k) for k in _PAIRED_KEYS)
+    """Whether the two folders ran the same scenes, round for round."""
+    return all(a.benchmark.get(k) == b.benchmark.get(k) for k in _SCENE_KEYS)
+
+
+def _perception_differs(a: Folder, b: Folder) -> list[str]:
+    """The perception settings in which two folders differ (empty: the same first views too)."""
+    return [k for k in _PERCEPTION_KEYS if a.benchmark.get(k) != b.benchmark.get(k)]
+
+
+def _pair_note(e: dict) -> str:
+    """``"; same scenes, view: single vs multi"`` where only the scenes are shared, else ``""``."""
+    if not e.get("differs"):
+        return ""
+    return "; same scenes, " + ", ".join(f"{k}: {e['differs'][k][0]} vs {e['differs'][k][1]}" for k in e["differs"])
 
 
 def report(folders: Sequence[Folder], *, resamples: int = 2000) -> dict:
@@ -162,6 +182,7 @@ def report(folders: Sequence[Folder], *, resamples: int = 2000) -> dict:
             a, b = folders[i], folders[j]
             entry = {"a": a.label, "b": b.label, "paired": _paired(a, b)}
             if entry["paired"]:
+                entry["differs"] = {k: [a.benchmark.get(k), b.benchmark.get(k)] for k in _perception_differs(a, b)}
                 entry.update(paired_difference(a, b, resamples=resamples))
             pairs.append(entry)
     return {"planners": planners, "pairs": pairs}
@@ -193,6 +214,7 @@ def card_entry(rep: dict) -> dict:
                 "rounds": e["rounds"],
                 "gsr": _pct1(e["gsr"]), "gsr_ci": [_pct1(v) for v in e["gsr_ci"]],
                 "dr": _pct1(e["dr"]), "dr_ci": [_pct1(v) for v in e["dr_ci"]],
+                **({"differs": e["differs"]} if e.get("differs") else {}),
             }
     return entry
 
@@ -238,7 +260,7 @@ def _print(rep: dict) -> None:
         if not e["paired"]:
             print(f"{e['a']} vs {e['b']}: not the same scenes (benchmark settings differ): no paired difference")
             continue
-        print(f"{e['a']} - {e['b']} ({e['rounds']} rounds): GSR {_signed(e['gsr'], e['gsr_ci'])}, "
+        print(f"{e['a']} - {e['b']} ({e['rounds']} rounds{_pair_note(e)}): GSR {_signed(e['gsr'], e['gsr_ci'])}, "
               f"DR {_signed(e['dr'], e['dr_ci'])}")
     if any(e.get("paired") for e in rep["pairs"]):
         print("(* the 95% CI excludes zero)")
@@ -283,7 +305,7 @@ def _markdown(rep: dict) -> None:
         print("\nPaired differences (a − b, percentage points, bootstrap 95 % CI over the rounds both ran; "
               "`*`: the CI excludes zero):\n")
     for e in paired:
-        print(f"- {e['a']} − {e['b']} ({e['rounds']} rounds): GSR {_signed(e['gsr'], e['gsr_ci'])}, "
+        print(f"- {e['a']} − {e['b']} ({e['rounds']} rounds{_pair_note(e)}): GSR {_signed(e['gsr'], e['gsr_ci'])}, "
               f"DR {_signed(e['dr'], e['dr_ci'])}")
 
 

@@ -192,6 +192,47 @@ def test_compare_reports_rates_cis_and_the_paired_difference(tmp_path, capsys):
     assert packed["one"]["rounds"] == 2 and packed["one_minus_two"]["gsr_ci"] == [0.0, 0.0]
 
 
+class PoseRecording(Recording):
+    """Records, at the first call, the pose of every body in the world (the scene as planned on)."""
+
+    def __init__(self, world):
+        super().__init__(None)
+        self.world, self.poses = world, None
+
+    def plan(self, points, camera_position, *, table_height):
+        if self.poses is None:
+            self.poses = np.stack([self.world.link_pose(b) for b in self.world.bodies()])
+        return super().plan(points, camera_position, table_height=table_height)
+
+
+def test_other_perception_settings_share_the_scenes_and_compare_pairs_them(tmp_path, capsys):
+    """Multi-view, the VGN protocol and another noise level see the same scene in a round
+    as single view, so ``compare`` pairs them by scene and names what differs."""
+    from dataclasses import replace
+
+    base = BenchmarkConfig(scene="packed", rounds=1, seed=4)
+    others = [replace(base, view="multi"), replace(base, protocol="vgn"), replace(base, noise_std=0.001)]
+    scenes = []
+    for config in [base, *others]:
+        with World() as world:
+            planner = PoseRecording(world)
+            run_round(RoundContext(config, world), planner, 0, 0)
+            scenes.append(planner.poses)
+    for other in scenes[1:]:
+        np.testing.assert_array_equal(other, scenes[0])
+    run_benchmark(base, "baseline", out=tmp_path / "single", progress=False)
+    run_benchmark(others[0], "baseline", out=tmp_path / "multi", progress=False)
+    run_benchmark(replace(base, seed=5), "baseline", out=tmp_path / "seed5", progress=False)
+    folders = [str(tmp_path / n) for n in ("multi", "single", "seed5")]
+    assert compare_main([*folders, "--json"]) == 0
+    pairs = {(e["a"].split()[0], e["b"].split()[0]): e for e in json.loads(capsys.readouterr().out)["pairs"]}
+    assert pairs["multi", "single"]["paired"] and pairs["multi", "single"]["differs"] == {"view": ["multi", "single"]}
+    assert pairs["multi", "single"]["rounds"] == 1
+    assert not pairs["multi", "seed5"]["paired"] and not pairs["single", "seed5"]["paired"]  # other scenes
+    assert compare_main([*folders[:2], "--markdown", "--names", "multi,single"]) == 0
+    assert "- multi − single (1 rounds; same scenes, view: multi vs single): GSR" in capsys.readouterr().out
+
+
 def test_an_out_folder_of_other_settings_is_refused(tmp_path):
     run_benchmark(BenchmarkConfig(scene="packed", rounds=1, seed=4), "baseline", out=tmp_path, progress=False)
     with pytest.raises(ValueError, match="other settings"):
