@@ -148,9 +148,11 @@ def _paired(a: Folder, b: Folder) -> bool:
     return all(a.benchmark.get(k) == b.benchmark.get(k) for k in _SCENE_KEYS)
 
 
-def _perception_differs(a: Folder, b: Folder) -> list[str]:
-    """The perception settings in which two folders differ (empty: the same first views too)."""
-    return [k for k in _PERCEPTION_KEYS if a.benchmark.get(k) != b.benchmark.get(k)]
+def _perception_differences(a: Folder, b: Folder) -> dict[str, list]:
+    """``{setting: [a's, b's]}`` for the perception settings the two folders differ in
+    (empty: the same first views too)."""
+    values = {k: [a.benchmark.get(k), b.benchmark.get(k)] for k in _PERCEPTION_KEYS}
+    return {k: v for k, v in values.items() if v[0] != v[1]}
 
 
 def _pair_note(e: dict) -> str:
@@ -182,7 +184,7 @@ def report(folders: Sequence[Folder], *, resamples: int = 2000) -> dict:
             a, b = folders[i], folders[j]
             entry = {"a": a.label, "b": b.label, "paired": _paired(a, b)}
             if entry["paired"]:
-                entry["differs"] = {k: [a.benchmark.get(k), b.benchmark.get(k)] for k in _perception_differs(a, b)}
+                entry["differs"] = _perception_differences(a, b)
                 entry.update(paired_difference(a, b, resamples=resamples))
             pairs.append(entry)
     return {"planners": planners, "pairs": pairs}
