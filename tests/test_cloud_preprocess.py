@@ -246,6 +246,31 @@ def test_voxel_independent_of_input_order():
     assert voxel_downsample(pts, 0.0055, nrm).horizontal_z is None  # only when asked
 
 
+def test_voxel_order_is_canonical_when_points_of_a_cell_share_x():
+    """The fast sort on (cell, x) is only taken without ties in x inside a cell; with them
+    (a cloud on an x-grid, no exact duplicates) the result is still bitwise order-free."""
+    rng = np.random.default_rng(6)
+    for grid_x in (False, True):  # without ties (the fast sort), with them (the full one)
+        pts = (rng.random((4000, 3)) * 0.2).astype(np.float32)
+        if grid_x:
+            pts[:, 0] = np.round(pts[:, 0] / 0.001) * 0.001  # equal x inside 5.5 mm cells
+        nrm = rng.normal(size=(4000, 3)).astype(np.float32)
+        a = voxel_downsample(pts, 0.0055, nrm)
+        perm = rng.permutation(4000)
+        b = voxel_downsample(pts[perm], 0.0055, nrm[perm])
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.normals, b.normals)
+        np.testing.assert_array_equal(a.counts, b.counts)
+        # and the sums run in the order of a sort on (cell, x, y, z): bitwise its centroids
+        cells = np.floor(pts.astype(np.float64) / 0.0055).astype(np.int64)
+        order = np.lexsort([pts[:, 2], pts[:, 1], pts[:, 0], cells[:, 2], cells[:, 1], cells[:, 0]])
+        c = cells[order]
+        starts = np.flatnonzero(np.append(True, (c[1:] != c[:-1]).any(axis=1)))
+        sums = np.add.reduceat(pts[order].astype(np.float64), starts, axis=0)
+        counts = np.diff(np.append(starts, len(pts)))
+        np.testing.assert_array_equal(a.points, (sums / counts[:, None]).astype(np.float32))
+
+
 def test_voxel_cancelling_normals_are_defined():
     pts = np.array([[0.001, 0.001, 0.001], [0.002, 0.002, 0.002]], np.float32)
     g = voxel_downsample(pts, 0.01, np.array([[0, 0, 1.0], [0, 0, -1.0]]))
@@ -292,6 +317,7 @@ def test_preprocess_equals_the_chain_of_stages():
     np.testing.assert_array_equal(cloud.points, grid.points)
     np.testing.assert_array_equal(cloud.normals, grid.normals)
     assert cloud.stats.radius == len(p)
+    assert cloud.stats.cropped > cloud.stats.statistical > cloud.stats.radius  # both filters act
     assert 2000 < len(cloud) < 6000  # the brief: about 4k-6k after downsampling
     # Table voxels (away from objects) have normals close to +z.
     table = (cloud.points[:, 2] < 0.052) & (cloud.points[:, 0] < 0.04)
@@ -370,7 +396,7 @@ def test_searches_break_exact_ties_by_at_most_a_nanometre():
 
 def test_knn_table_is_the_brute_force_one_before_and_after_a_filter():
     """The one k-NN table of :func:`preprocess` (a sliding-midpoint k-d tree, then
-    ``subset`` after each filter) holds exactly the brute-force neighbours, in order."""
+    ``subset`` after the filters) holds exactly the brute-force neighbours, in order."""
     from orbitgrasp.model.cloud._preprocess import _Knn
 
     scene = synthetic_depth_scene(seed=4)
@@ -391,3 +417,19 @@ def test_knn_table_is_the_brute_force_one_before_and_after_a_filter():
     d, i = brute(knn.search[keep])  # a filtered cloud keeps its points' coordinates
     np.testing.assert_array_equal(sub.index, i)
     np.testing.assert_allclose(sub.dist, d, rtol=0, atol=1e-15)
+
+
+def test_knn_column_is_the_subset_tables_column():
+    """ROR reads one column of the SOR survivors' table without building it
+    (``_Knn.column``): the same distances as ``subset``, also when fewer points than
+    ``k`` survive."""
+    from orbitgrasp.model.cloud._preprocess import _Knn
+
+    scene = synthetic_depth_scene(seed=5)
+    pts = scene.points[np.random.default_rng(2).permutation(len(scene.points))[:2000]]
+    knn = _Knn(pts, 9)
+    rng = np.random.default_rng(3)
+    for keep in (rng.random(2000) > 0.3, np.ones(2000, bool), np.arange(2000) < 6):
+        sub = knn.subset(keep)
+        for j in (0, 4, min(8, sub.k - 1)):
+            np.testing.assert_array_equal(knn.column(keep, j), sub.dist[:, j])

@@ -206,7 +206,7 @@ class VoxelGrid(NamedTuple):
 
 # --------------------------------------------------------------------------- helpers
 
-#: Query rows per chunk of the k-d tree and PCA work (bounds the temporaries to a few MB).
+#: Rows per chunk of the PCA work of the normals (bounds the temporaries to a few MB).
 _CHUNK = 8192
 
 
@@ -242,14 +242,14 @@ def _camera(camera_position: Any, num_points: int | None = None) -> np.ndarray |
 
 
 def _query(tree: cKDTree, points: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(N, k)`` ascending distances and indices of the ``k`` nearest tree points (chunked)."""
-    d = np.empty((points.shape[0], k), dtype=np.float64)
-    i = np.empty((points.shape[0], k), dtype=np.intp)
-    for lo in range(0, points.shape[0], _CHUNK):
-        hi = min(lo + _CHUNK, points.shape[0])
-        dd, ii = tree.query(points[lo:hi], k=k, workers=-1)
-        d[lo:hi], i[lo:hi] = dd.reshape(hi - lo, k), ii.reshape(hi - lo, k)
-    return d, i
+    """``(N, k)`` ascending distances and indices of the ``k`` nearest tree points.
+
+    One threaded call over all rows: the output is ``(N, k)`` whatever the chunking, and
+    scipy splits the rows among its threads once instead of once per chunk.
+    """
+    d, i = tree.query(points, k=k, workers=-1)
+    n = points.shape[0]
+    return np.asarray(d, dtype=np.float64).reshape(n, k), np.asarray(i, dtype=np.intp).reshape(n, k)
 
 
 #: Largest offset (metres) of the fixed jitter the k-d tree searches run on. A k-d tree
@@ -279,9 +279,10 @@ class _Knn:
 
     :meth:`subset` gives the same table for a filtered cloud without a full new search:
     a row whose ``k`` neighbours all survive the filter is still exact (the survivors
-    hold its k nearest), only the other rows are searched again. :func:`preprocess`
-    thereby runs one k-d tree search for SOR, ROR and normals together. Results can
-    differ from a fresh search only in the choice among exactly equidistant points.
+    hold its k nearest), only the other rows are searched again; :meth:`column` gives one
+    column of that table without building it. :func:`preprocess` thereby runs one k-d
+    tree search for SOR, ROR and normals together. Results can differ from a fresh
+    search only in the choice among exactly equidistant points.
     """
 
     def __init__(
@@ -316,6 +317,24 @@ class _Knn:
             d, i = _query(_tree(search), search[stale], self.k)
             dist[stale], index[stale] = d, i
         return _Knn(pts, self.k, dist, index, search)
+
+    def column(self, keep: np.ndarray, j: int) -> np.ndarray:
+        """``self.subset(keep).dist[:, j]`` (the ``(j + 1)``-th nearest distance, the point
+        included) without building the subset's table: ``(keep.sum(),)`` float64.
+
+        A row whose ``k`` neighbours all survive keeps its distance; the others are
+        searched again among the survivors. Needs ``j < min(k, keep.sum())``.
+        """
+        if keep.all():
+            return self.dist[:, j].copy()
+        search = self.search[keep]
+        if search.shape[0] < self.k:
+            return _Knn(self.points[keep], self.k, search=search).dist[:, j]
+        col = self.dist[keep, j]
+        stale = np.flatnonzero((~keep)[self.index].any(axis=1)[keep])
+        if stale.size:
+            col[stale] = _query(_tree(search), search[stale], j + 1)[0][:, j]
+        return col
 
 
 # --------------------------------------------------------------------------- stages
@@ -449,16 +468,23 @@ def _normals(
     normals = np.empty((n, 3), dtype=np.float64)
     fallback = np.empty(n, dtype=bool)
 
+    axes = [np.ascontiguousarray(pts[:, a]) for a in range(3)]
+
     def chunk(lo: int) -> None:
         hi = min(lo + _CHUNK, n)
         inside = knn.dist[lo:hi, :k] <= radius  # column 0 is the point itself (distance 0)
         count = inside.sum(axis=1)
-        # Offsets from the point (float32, exact to ~1e-9 m at scene scale), then float64.
-        nb = np.take(pts, knn.index[lo:hi, :k], axis=0) - pts[lo:hi, None, :]
-        nb = nb.astype(np.float64) * inside[..., None]
+        idx = knn.index[lo:hi, :k]
+        # Per axis, the (m, k) offsets from the point (float32, exact to ~1e-9 m at scene
+        # scale), then float64; the six covariance entries as row-wise dot products.
+        off = [(c[idx] - c[lo:hi, None]).astype(np.float64) * inside for c in axes]
         cnt = np.maximum(count, 1).astype(np.float64)
-        mean = nb.sum(axis=1) / cnt[:, None]
-        cov = np.matmul(nb.transpose(0, 2, 1), nb) / cnt[:, None, None]
+        mean = np.stack([o.sum(axis=1) for o in off], axis=1) / cnt[:, None]
+        cov = np.empty((hi - lo, 3, 3))
+        for a in range(3):
+            for b in range(a, 3):
+                cov[:, a, b] = cov[:, b, a] = np.einsum("nk,nk->n", off[a], off[b])
+        cov /= cnt[:, None, None]
         cov -= mean[:, :, None] * mean[:, None, :]
         normals[lo:hi], separated = _smallest_eigenvector(cov)
         fallback[lo:hi] = (count < 3) | ~separated
@@ -551,17 +577,26 @@ def voxel_downsample(points: Any, voxel_size: float, normals: Any = None, *, hor
     else:  # absurd extent for the voxel size: sort on the three cell indices
         cell_keys = [cells[:, 2], cells[:, 1], cells[:, 0]]
     # Canonical order: by cell, then by coordinates (then by normal, only needed for
-    # exact duplicate points), so the sums below do not depend on the input order.
-    order = np.lexsort([pts[:, 2], pts[:, 1], pts[:, 0], *cell_keys])
-    if nrm is not None:
-        sp = pts[order]
-        if (sp[1:] == sp[:-1]).all(axis=1).any():
-            order = np.lexsort(
-                [nrm[:, 2], nrm[:, 1], nrm[:, 0], pts[:, 2], pts[:, 1], pts[:, 0], *cell_keys]
-            )
+    # exact duplicate points), so the sums below do not depend on the input order. The
+    # sort is on (cell, x); the few runs of points of a cell that share their x are then
+    # ordered by (y, z) in place, which is the order of a sort on all three.
+    order = np.lexsort([pts[:, 0], *cell_keys])
     c = cells[order]
     new = np.ones(len(c), dtype=bool)
     new[1:] = (c[1:] != c[:-1]).any(axis=1)
+    sx = pts[order, 0]
+    tie = ~new[1:] & (sx[1:] == sx[:-1])  # position i + 1 continues the run of position i
+    if tie.any():
+        run = np.cumsum(np.append(True, ~tie)) - 1  # run id per sorted position
+        rows = np.flatnonzero(np.append(tie, False) | np.append(False, tie))
+        sub = order[rows]
+        order[rows] = sub[np.lexsort([pts[sub, 2], pts[sub, 1], run[rows]])]
+        if nrm is not None:
+            sp = pts[order]
+            if (sp[1:] == sp[:-1]).all(axis=1).any():
+                order = np.lexsort(
+                    [nrm[:, 2], nrm[:, 1], nrm[:, 0], pts[:, 2], pts[:, 1], pts[:, 0], *cell_keys]
+                )
     starts = np.flatnonzero(new)
     counts = np.diff(np.append(starts, len(c)))
     sums = np.add.reduceat(p64[order], starts, axis=0)
@@ -664,16 +699,25 @@ def preprocess(
         ks.append(est.max_neighbors)
     knn = _Knn(pts, max(ks)) if ks else None
 
+    # The table is compacted once, after both filters: ROR only needs one column of the
+    # SOR survivors' table (_Knn.column), and the survivors of both filters get the
+    # exact table of the final cloud either way.
+    kept = None if knn is None else np.ones(pts.shape[0], dtype=bool)  # rows of knn still in pts
     if sor is not None:
         keep = _sor_mask(knn, sor.num_neighbors, float(sor.std_ratio))
         apply(keep, "statistical outlier removal")
-        knn = knn.subset(keep)
+        kept = keep
     n_sor = pts.shape[0]
     if ror is not None:
-        keep = _ror_mask(knn, float(ror.radius), ror.min_points)
+        if ror.min_points + 1 > pts.shape[0]:
+            keep = np.zeros(pts.shape[0], dtype=bool)
+        else:
+            keep = knn.column(kept, ror.min_points) <= float(ror.radius)  # column 0: the point
         apply(keep, "radius outlier removal")
-        knn = knn.subset(keep)
+        kept[kept] = keep
     n_ror = pts.shape[0]
+    if knn is not None:
+        knn = knn.subset(kept)
     estimated = nrm is None
     fallbacks = 0
     if est is not None:
