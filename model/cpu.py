@@ -45,33 +45,43 @@ class CpuInfo:
     flags: frozenset[str]
     torch_capability: str
     cores: int
+    #: x86 ``cpu family`` and ``model`` numbers ("" where ``/proc/cpuinfo`` has none): one
+    #: model name ("AMD EPYC") covers CPUs of very different speed, these tell them apart
+    family: str = ""
+    model_number: str = ""
 
     @property
     def bf16_flags(self) -> tuple[str, ...]:
         return tuple(f for f in BF16_FLAGS if f in self.flags)
 
     def describe(self) -> str:
-        """One line: model, torch capability, bf16 hardware (for logs and speed figures)."""
+        """One line: model (with family and model number), cores, torch capability, bf16
+        hardware (for logs, model cards and speed figures)."""
         bf16 = "+".join(self.bf16_flags) or "no bf16 instructions"
-        return f"{self.model} ({self.cores} cores, {self.torch_capability}, {bf16})"
+        ident = f"family {self.family} model {self.model_number}, " if self.family and self.model_number else ""
+        return f"{self.model} ({ident}{self.cores} cores, {self.torch_capability}, {bf16})"
 
 
-def _read_cpuinfo(path: str = "/proc/cpuinfo") -> tuple[str, frozenset[str]]:
-    model, flags = "", frozenset()
+def _read_cpuinfo(path: str = "/proc/cpuinfo") -> dict[str, str]:
+    """The first processor's ``model name``, ``cpu family``, ``model`` and flags (x86
+    ``flags`` or Arm ``Features``) from ``path``; missing keys are absent."""
+    found: dict[str, str] = {}
+    wanted = {"model name": "model", "cpu family": "family", "model": "model_number",
+              "flags": "flags", "Features": "flags"}
     try:
         with open(path, encoding="utf-8", errors="replace") as f:
             for line in f:
+                if not line.strip():  # the end of the first processor's block
+                    if found:
+                        break
+                    continue
                 key, _, value = line.partition(":")
-                key = key.strip()
-                if key == "model name" and not model:
-                    model = value.strip()
-                elif key in ("flags", "Features") and not flags:
-                    flags = frozenset(value.split())
-                if model and flags:
-                    break
+                name = wanted.get(key.strip())
+                if name is not None and name not in found:
+                    found[name] = value.strip()
     except OSError:
         pass
-    return model or platform.processor() or platform.machine(), flags
+    return found
 
 
 def usable_cores() -> int:
@@ -82,12 +92,19 @@ def usable_cores() -> int:
 @lru_cache(maxsize=1)
 def cpu_info() -> CpuInfo:
     """This machine's :class:`CpuInfo` (read once)."""
-    model, flags = _read_cpuinfo()
+    info = _read_cpuinfo()
     try:
         capability = torch.backends.cpu.get_cpu_capability()
     except AttributeError:  # pragma: no cover - older torch
         capability = "unknown"
-    return CpuInfo(model=model, flags=flags, torch_capability=str(capability), cores=usable_cores())
+    return CpuInfo(
+        model=info.get("model") or platform.processor() or platform.machine(),
+        flags=frozenset(info.get("flags", "").split()),
+        torch_capability=str(capability),
+        cores=usable_cores(),
+        family=info.get("family", ""),
+        model_number=info.get("model_number", ""),
+    )
 
 
 def fast_bf16(device: torch.device | str = "cpu", *, flags: frozenset[str] | set[str] | None = None) -> bool:

@@ -134,6 +134,9 @@ def test_a_few_steps_lower_the_loss(tmp_path: Path, bundle: TrainingBundle) -> N
     assert after < before - 0.1, (before, after)
     assert {"val_loss", "val_accuracy", "val_ap"} <= set(card["validation"])
     assert card["training"]["steps_done"] == 40
+    from orbitgrasp.model.cpu import cpu_info
+
+    assert card["training"]["hardware"].endswith(cpu_info().describe())  # the CPU named, not only "cpu"
     for name in ("log.csv", "curves.png", "model.safetensors", "card.json", "checkpoint.pt",
                  "best.safetensors", "best.json"):
         assert (tmp_path / name).stat().st_size > 0
@@ -288,6 +291,27 @@ def test_auto_edge_precision_follows_the_cpu_flags():
     assert resolve_precision("fp32", "cpu", flags={"amx_bf16"}) == "fp32"
     with pytest.raises(ValueError, match="precision"):
         resolve_precision("fp16", "cpu")
+
+
+def test_cpuinfo_gives_the_model_its_family_and_number_and_the_flags(tmp_path):
+    """One model name ("AMD EPYC") covers CPUs of very different speed: the description
+    carries the family and model numbers; only the first processor's block is read."""
+    from orbitgrasp.model.cpu import CpuInfo, _read_cpuinfo
+
+    x86 = tmp_path / "x86"
+    x86.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\n"
+                   "model name\t: AMD EPYC\nflags\t\t: fpu avx2 avx512f avx512_bf16\n\n"
+                   "processor\t: 1\ncpu family\t: 99\nmodel\t\t: 9\nmodel name\t: other\n")
+    info = _read_cpuinfo(str(x86))
+    assert info == {"family": "26", "model_number": "2", "model": "AMD EPYC",
+                    "flags": "fpu avx2 avx512f avx512_bf16"}
+    arm = tmp_path / "arm"
+    arm.write_text("processor\t: 0\nBogoMIPS\t: 50.00\nFeatures\t: fp asimd bf16\n\n")
+    assert _read_cpuinfo(str(arm)) == {"flags": "fp asimd bf16"}
+    assert _read_cpuinfo(str(tmp_path / "missing")) == {}
+    c = CpuInfo("AMD EPYC", frozenset({"avx512_bf16"}), "AVX512", 2, family="26", model_number="2")
+    assert c.describe() == "AMD EPYC (family 26 model 2, 2 cores, AVX512, avx512_bf16)"
+    assert CpuInfo("Neoverse", frozenset(), "DEFAULT", 4).describe() == "Neoverse (4 cores, DEFAULT, no bf16 instructions)"
 
 
 def test_the_trainer_resolves_auto_on_this_machine(bundle, tmp_path):

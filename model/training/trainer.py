@@ -46,7 +46,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from orbitgrasp.model.config import DEFAULT_PRESET, config_to_dict, get_preset
-from orbitgrasp.model.cpu import PRECISIONS, resolve_precision
+from orbitgrasp.model.cpu import PRECISIONS, cpu_info, resolve_precision
 from orbitgrasp.model.data.bundle import TrainingBundle
 from orbitgrasp.model.network import GraspQualityNet
 from orbitgrasp.model.nn import dropout_generator
@@ -489,7 +489,7 @@ class Trainer:
             "config": config_to_dict(self.model.config),
             "training": {**self.config.to_dict(), "edge_precision": self.edge_precision, "steps_done": self.step, "wall_s": round(self.elapsed_s, 1),
                          "best_step": self.best_step, "best_val_ap": self.best_ap,
-                         "hardware": _hardware(self.device)},
+                         "hardware": _hardware(self.device, self.config.data_parallel)},
             "gripper": self.data_info["gripper"],
             "data": self.data_info,
             "init": self.init_info,
@@ -549,10 +549,13 @@ def _truncate_log(log_csv: Path, step: int) -> None:
     log.info("%s: dropped %d rows after step %d", log_csv, len(rows) - len(keep), step)
 
 
-def _hardware(device: torch.device) -> str:
+def _hardware(device: torch.device, data_parallel: int = 1) -> str:
+    """What trained: the GPU's name, or the CPU's threads and :meth:`CpuInfo.describe`."""
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
-    return f"cpu x{torch.get_num_threads()} threads ({os.cpu_count()} cores)"
+    workers = f"{data_parallel} data-parallel workers of " if data_parallel > 1 else ""
+    n = torch.get_num_threads()
+    return f"cpu, {workers}{n} thread{'' if n == 1 else 's'}: {cpu_info().describe()}"
 
 
 def plot_curves(log_csv: Path, png: Path) -> bool:
