@@ -384,10 +384,14 @@ def statistical_outlier_mask(points: Any, num_neighbors: int, std_ratio: float) 
     return _sor_mask(_Knn(pts, int(num_neighbors)), int(num_neighbors), float(std_ratio))
 
 
-def _ror_mask(knn: _Knn, radius: float, min_points: int) -> np.ndarray:
-    if min_points + 1 > knn.points.shape[0]:
-        return np.zeros(knn.points.shape[0], dtype=bool)
-    return knn.dist[:, min_points] <= radius  # column 0 is the point itself
+def _ror_mask(knn: _Knn, radius: float, min_points: int, keep: np.ndarray | None = None) -> np.ndarray:
+    """ROR keep-mask of ``knn``'s points, or of those ``keep`` selects (read from the
+    table with :meth:`_Knn.column`, without building the subset's table)."""
+    n = knn.points.shape[0] if keep is None else int(keep.sum())
+    if min_points + 1 > n:
+        return np.zeros(n, dtype=bool)
+    kth = knn.dist[:, min_points] if keep is None else knn.column(keep, min_points)
+    return kth <= radius  # column 0 is the point itself
 
 
 def radius_outlier_mask(points: Any, radius: float, min_points: int) -> np.ndarray:
@@ -709,10 +713,7 @@ def preprocess(
         kept = keep
     n_sor = pts.shape[0]
     if ror is not None:
-        if ror.min_points + 1 > pts.shape[0]:
-            keep = np.zeros(pts.shape[0], dtype=bool)
-        else:
-            keep = knn.column(kept, ror.min_points) <= float(ror.radius)  # column 0: the point
+        keep = _ror_mask(knn, float(ror.radius), ror.min_points, kept)
         apply(keep, "radius outlier removal")
         kept[kept] = keep
     n_ror = pts.shape[0]
