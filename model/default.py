@@ -31,10 +31,12 @@ DEFAULT_WEIGHTS = _WEIGHTS_DIR / "default.safetensors"
 #: Their model card.
 DEFAULT_CARD = _WEIGHTS_DIR / "default.json"
 
-#: The bundled models by name: ``default`` (trained on Panda labels) and ``robotiq_2f85``
-#: (fine-tuned from it on Robotiq 2F-85 labels). Each is ``<name>.safetensors`` with its
-#: card ``<name>.json`` in ``model/weights``.
-BUNDLED_MODELS = ("default", "robotiq_2f85")
+#: The bundled models by name: ``default`` (``cpu-l2m2``, trained on Panda labels),
+#: ``robotiq_2f85`` (fine-tuned from it on Robotiq 2F-85 labels) and ``cpu_l3m2`` (the
+#: lmax-3 CPU preset on Panda labels: better on packed validation scenes, about 1.7x the
+#: default's forward time). Each is ``<name>.safetensors`` with its card ``<name>.json``
+#: in ``model/weights``.
+BUNDLED_MODELS = ("default", "robotiq_2f85", "cpu_l3m2")
 
 
 def bundled_model(name: str = "default") -> tuple[Path, Path]:

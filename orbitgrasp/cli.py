@@ -96,7 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
     serve.add_argument("--port", type=int, default=None, help="port (default 8000)")
     serve.add_argument("--model", default=None, metavar="NAME_OR_PATH",
-                       help="a bundled model (default, robotiq_2f85) or a weights file (.safetensors); "
+                       help="a bundled model (default, robotiq_2f85, cpu_l3m2) or a weights file (.safetensors); "
                        "default: the bundled default")
     serve.add_argument("--device", choices=["cpu", "cuda"], default=None)
     serve.add_argument("--precision", choices=["fp32", "bf16", "auto"], default=None,

@@ -30,8 +30,9 @@ class Settings(BaseSettings):
     grpc_port: int | None = Field(None, ge=0, le=65535, description="also serve gRPC on host:grpc_port")
     model: Literal[BUNDLED_MODELS] = Field(  # type: ignore[valid-type]
         "default",
-        description="the bundled model to serve: default (Franka Panda labels) or robotiq_2f85 (fine-tuned on "
-        "Robotiq 2F-85 labels; its grasps are for that hand unless a request names another); unused with model_path",
+        description="the bundled model to serve: default (Franka Panda labels), robotiq_2f85 (fine-tuned on "
+        "Robotiq 2F-85 labels; its grasps are for that hand unless a request names another) or cpu_l3m2 (the "
+        "lmax-3 CPU preset on Panda labels, about 1.7x the default's forward time); unused with model_path",
     )
     model_path: Path | None = Field(None, description="weights (.safetensors) to serve instead of a bundled model")
     device: Literal["cpu", "cuda"] = "cpu"

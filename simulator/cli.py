@@ -47,7 +47,7 @@ def benchmark_parser() -> argparse.ArgumentParser:
     p.add_argument("--gripper", choices=sorted(GRIPPERS), default="panda",
                    help="the simulated hand and the geometry the planner decodes grasps for (default panda)")
     p.add_argument("--planner", default="model",
-                   help="'model' (the bundled default), 'model:robotiq_2f85' (the bundled 2F-85 model), "
+                   help="'model' (the bundled default), 'model:NAME' (a bundled model: robotiq_2f85, cpu_l3m2), "
                    "'baseline', a .safetensors path, or a service URL")
     p.add_argument("--protocol", choices=["orbitgrasp", "vgn"], default="orbitgrasp",
                    help="perception: 'orbitgrasp' (back-projected depth, point noise; default) or 'vgn' (depth "

@@ -25,9 +25,9 @@ def test_card_matches_the_weights(name):
         assert card[key], key
     assert weights.stat().st_size <= 30 * 1024 * 1024
     detector, served = default.load_detector(model=name)
-    assert served["gripper"] == card.get("gripper", "panda") == ("panda" if name == "default" else name)
+    assert served["gripper"] == card.get("gripper", "panda") == ("robotiq_2f85" if name == "robotiq_2f85" else "panda")
     assert detector.network.config == get_preset(card["preset"])
-    with pytest.raises(ValueError, match="bundled: default, robotiq_2f85"):
+    with pytest.raises(ValueError, match="bundled: default, robotiq_2f85, cpu_l3m2"):
         default.bundled_model("robotiq_3f")
 
 
