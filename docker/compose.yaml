@@ -21,7 +21,8 @@ x-service: &service
   environment:
     ORBITGRASP_TOKEN: ${ORBITGRASP_TOKEN:-}
     ORBITGRASP_TORCH_THREADS: ${ORBITGRASP_TORCH_THREADS:-2}
-    # a bundled model: default (Franka Panda), robotiq_2f85 (Robotiq 2F-85) or cpu_l3m2 (lmax 3, Panda); ignored with MODEL_PATH
+    # a bundled model: default (Franka Panda), robotiq_2f85 (Robotiq 2F-85) or cpu_l3m2 (lmax 3, Panda);
+    # ignored with MODEL_PATH
     ORBITGRASP_MODEL: ${ORBITGRASP_MODEL:-default}
     # ORBITGRASP_MODEL_PATH: /weights/model.safetensors
     ORBITGRASP_LOG_FORMAT: json
