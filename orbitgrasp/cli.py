@@ -36,6 +36,49 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def bundled_models_table() -> list[dict[str, object]]:
+    """One row per bundled model, from its stored card (nothing is loaded): ``model`` (the
+    name ``--model`` takes), ``name``, ``version``, ``preset``, ``parameters``, ``gripper``,
+    ``megabytes`` (the weights file), ``val_ap`` (held-out AP of its training bundle,
+    ``None`` when the card has none) and ``sha256``."""
+    from orbitgrasp.model.default import BUNDLED_MODELS, bundled_model, default_card
+
+    rows: list[dict[str, object]] = []
+    for model in BUNDLED_MODELS:
+        card, weights = default_card(model), bundled_model(model)[0]
+        rows.append({
+            "model": model,
+            "name": card["name"],
+            "version": str(card["version"]),
+            "preset": card["preset"],
+            "parameters": int(card["parameters"]),
+            "gripper": card.get("gripper", "panda"),
+            "megabytes": round(weights.stat().st_size / 1e6, 1),
+            "val_ap": card.get("validation", {}).get("val_ap"),
+            "sha256": card["sha256"],
+        })
+    return rows
+
+
+def _models(args: argparse.Namespace) -> int:
+    import json
+
+    rows = bundled_models_table()
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    print(f"{'--model':<14} {'name':<26} {'version':<8} {'preset':<10} {'parameters':>10} {'gripper':<13} "
+          f"{'MB':>5} {'val AP':>6}  sha256")
+    for r in rows:
+        ap = "-" if r["val_ap"] is None else f"{r['val_ap']:.3f}"
+        print(f"{r['model']:<14} {r['name']:<26} {r['version']:<8} {r['preset']:<10} {r['parameters']:>10,} "
+              f"{r['gripper']:<13} {r['megabytes']:>5} {ap:>6}  {str(r['sha256'])[:12]}")
+    from orbitgrasp.model.default import DEFAULT_CARD
+
+    print(f"(val AP: each model's own held-out scenes, not one common set; the cards: {DEFAULT_CARD.parent}/*.json)")
+    return 0
+
+
 def _bench(argv: list[str]) -> int:
     from orbitgrasp.model.benchmarks.network import main as bench_main
 
@@ -106,6 +149,10 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--viewer", action="store_true", default=None,
                        help="serve the interactive 3-D viewer at /viewer (default: off)")
     serve.set_defaults(run=_serve)
+
+    models = sub.add_parser("models", help="list the bundled models (the names serve --model takes) and their cards")
+    models.add_argument("--json", action="store_true", help="print the rows as JSON")
+    models.set_defaults(run=_models)
 
     sub.add_parser("bench", help="time the network's presets (orbitgrasp bench --help for options)")
     sub.add_parser("benchmark", help="clutter-removal benchmark in PyBullet (orbitgrasp benchmark --help)")

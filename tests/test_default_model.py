@@ -86,3 +86,23 @@ def test_trained_weights_are_equivariant_on_a_real_neighbourhood(dtype, name):
             INVARIANT, dtype=dtype, translate=dtype == torch.float64, trials=1,
         )
     assert err < (1e-9 if dtype == torch.float64 else 1e-4)
+
+
+def test_orbitgrasp_models_lists_every_bundled_model_from_its_card(capsys):
+    import json
+
+    from orbitgrasp.cli import main
+
+    assert main(["models", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["model"] for r in rows] == list(default.BUNDLED_MODELS)
+    for row in rows:
+        weights, _ = default.bundled_model(row["model"])
+        card = default.default_card(row["model"])
+        assert row["sha256"] == card["sha256"] == sha256_file(weights)
+        assert row["preset"] == card["preset"] and row["parameters"] == card["parameters"]
+        assert row["gripper"] == ("robotiq_2f85" if row["model"] == "robotiq_2f85" else "panda")
+    assert main(["models"]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in table[1:1 + len(rows)]] == list(default.BUNDLED_MODELS)
+    assert "1,372,033" in next(line for line in table if line.startswith("cpu_l3m2"))
