@@ -63,6 +63,8 @@ def bundled_models_table() -> list[dict[str, object]]:
 def _models(args: argparse.Namespace) -> int:
     import json
 
+    from orbitgrasp.model.default import DEFAULT_CARD
+
     rows = bundled_models_table()
     if args.json:
         print(json.dumps(rows, indent=1))
@@ -73,8 +75,6 @@ def _models(args: argparse.Namespace) -> int:
         ap = "-" if r["val_ap"] is None else f"{r['val_ap']:.3f}"
         print(f"{r['model']:<14} {r['name']:<26} {r['version']:<8} {r['preset']:<10} {r['parameters']:>10,} "
               f"{r['gripper']:<13} {r['megabytes']:>5} {ap:>6}  {str(r['sha256'])[:12]}")
-    from orbitgrasp.model.default import DEFAULT_CARD
-
     print(f"(val AP: each model's own held-out scenes, not one common set; the cards: {DEFAULT_CARD.parent}/*.json)")
     return 0
 
