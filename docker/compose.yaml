@@ -25,6 +25,8 @@ x-service: &service
     # ignored with MODEL_PATH
     ORBITGRASP_MODEL: ${ORBITGRASP_MODEL:-default}
     # ORBITGRASP_MODEL_PATH: /weights/model.safetensors
+    # a fixed camera's crop for requests that send no workspace: "x0,y0,z0,x1,y1,z1" (metres); empty: none
+    ORBITGRASP_WORKSPACE: ${ORBITGRASP_WORKSPACE:-}
     ORBITGRASP_LOG_FORMAT: json
     ORBITGRASP_QUEUE_SIZE: "32"
     XDG_CACHE_HOME: /tmp/cache  # the root file system is read-only

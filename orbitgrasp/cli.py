@@ -30,9 +30,18 @@ def serve_settings(args: argparse.Namespace):
 
 
 def _serve(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
     from orbitgrasp.service.server import serve
 
-    serve(serve_settings(args))
+    try:
+        settings = serve_settings(args)
+    except ValidationError as exc:  # an option or ORBITGRASP_* variable out of range: say which, no traceback
+        for err in exc.errors():
+            name = ".".join(str(p) for p in err["loc"])
+            print(f"orbitgrasp serve: {name} (ORBITGRASP_{name.upper()}): {err['msg']}", file=sys.stderr)
+        return 2
+    serve(settings)
     return 0
 
 
@@ -144,6 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--device", choices=["cpu", "cuda"], default=None)
     serve.add_argument("--precision", choices=["fp32", "bf16", "auto"], default=None,
                        help="the network's per-edge matmuls (default fp32; auto: bf16 only with AMX/AVX512-BF16)")
+    serve.add_argument("--workspace", default=None, metavar="X0,Y0,Z0,X1,Y1,Z1",
+                       help="crop every request that sends no workspace to this box (metres; default: no crop), "
+                       "so that a fixed camera's controllers can send whole frames")
     serve.add_argument("--grpc-port", dest="grpc_port", type=int, default=None,
                        help="also serve gRPC on this port (default: off)")
     serve.add_argument("--viewer", action="store_true", default=None,
@@ -166,10 +178,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["render"]:  # --camera -0.24,0.48,0.32: a vector, not an option
+    if argv[:1] in (["render"], ["serve"]):  # --camera -0.24,0.48,0.32: a vector, not an option
         try:
             from orbitgrasp_client.cli import join_vector_values
-        except ImportError:  # the client is not installed: render says so when it reads a cloud
+        except ImportError:  # the client is not installed: write --workspace=-0.1,... (render says so when it reads a cloud)
             pass
         else:
             argv = join_vector_values(argv)

@@ -16,7 +16,10 @@ number of concurrent clients (1, 4, 16) sends ``--requests`` detections of one
 
 ``--full-frame`` measures whole 640 x 480 depth frames instead (264k points, float32 body,
 the service's default options, one client), as sent and with a workspace: latency p50/p99
-and the median server stages (parse, preprocess, queue, inference, postprocess).
+and the median server stages (parse, preprocess, queue, inference, postprocess). With
+``--server-workspace`` the server started is given that box as its ``workspace`` setting
+(the crop of requests that send none, as for a fixed camera), so the frame "as sent" is
+cropped by the server.
 
 ``--preset l3m2`` serves random weights of that preset (the largest, for the memory
 figure). Use ``OMP_WAIT_POLICY=PASSIVE`` on a shared machine.
@@ -171,11 +174,14 @@ FULL_FRAME_TABLE = (-1.5, 1.8)
 FULL_FRAME_WORKSPACE = "-0.05,-0.05,0.02,0.35,0.35,0.40"
 
 
-def full_frame(url: str, requests: int, token: str | None = None) -> list[dict[str, Any]]:
+def full_frame(
+    url: str, requests: int, token: str | None = None, server_workspace: bool = False
+) -> list[dict[str, Any]]:
     """Latency of whole 640 x 480 depth frames through ``POST /v1/grasps`` (float32 body, the
     service's default options: k = 10, fitted table, collision check on), one client; once
-    as the camera gives it and once with a workspace. Rows: p50/p99 latency and the median
-    server stage times, seconds."""
+    as the camera gives it (``server_workspace``: the server crops it to its own setting)
+    and once with a workspace in the request. Rows: p50/p99 latency and the median server
+    stage times, seconds."""
     scene = synthetic_depth_scene(seed=1, table_extent=FULL_FRAME_TABLE)
     headers = {"content-type": "application/octet-stream"}
     if token:
@@ -183,7 +189,8 @@ def full_frame(url: str, requests: int, token: str | None = None) -> list[dict[s
     body = np.ascontiguousarray(scene.points, "<f4").tobytes()
     camera = ",".join(repr(float(v)) for v in scene.camera_position)
     rows = []
-    for name, extra in (("whole frame", {}), ("with workspace", {"workspace": FULL_FRAME_WORKSPACE})):
+    whole = "server workspace" if server_workspace else "whole frame"
+    for name, extra in ((whole, {}), ("with workspace", {"workspace": FULL_FRAME_WORKSPACE})):
         params = {"camera_position": camera, **extra}
         lat, stages = [], []
         with httpx.Client(base_url=url, timeout=600) as http:
@@ -196,7 +203,8 @@ def full_frame(url: str, requests: int, token: str | None = None) -> list[dict[s
                 if i:
                     lat.append(seconds)
                     stages.append({**out["timing"], "parse": out["server_timing"]["parse"],
-                                   "queue": out["server_timing"]["queue"], "grasps": len(out["grasps"])})
+                                   "queue": out["server_timing"]["queue"], "grasps": len(out["grasps"]),
+                                   "kept": out["funnel"]["points"]})
         med = {k: float(np.median([st[k] for st in stages])) for k in stages[0]}
         rows.append({"case": name, "points": len(scene.points), "n": len(lat),
                      "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), **med})
@@ -222,6 +230,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--queue-size", type=int, default=64)
     parser.add_argument("--full-frame", action="store_true",
                         help="instead: whole 640 x 480 depth frames (264k points), default options, one client")
+    parser.add_argument("--server-workspace", action="store_true",
+                        help=f"with --full-frame: start the server with workspace {FULL_FRAME_WORKSPACE} "
+                        "(ORBITGRASP_WORKSPACE), so that it crops the frames sent without one")
     args = parser.parse_args(argv)
     from orbitgrasp.model.cpu import cpu_info, matmul_roofline
 
@@ -234,16 +245,22 @@ def main(argv: list[str] | None = None) -> int:
     proc = weights = None
     url = args.url
     if url is None:
-        proc, url, weights = _start(args.preset, {"ORBITGRASP_QUEUE_SIZE": str(args.queue_size)})
+        env = {"ORBITGRASP_QUEUE_SIZE": str(args.queue_size)}
+        if args.server_workspace:
+            env["ORBITGRASP_WORKSPACE"] = FULL_FRAME_WORKSPACE
+        proc, url, weights = _start(args.preset, env)
+    elif args.server_workspace:
+        parser.error("--server-workspace starts its own server: leave out --url (set the workspace on that server)")
     try:
         card = httpx.get(f"{url}/v1/model", headers={"authorization": f"Bearer {args.token}"} if args.token else None).json()
         if args.full_frame:
+            ws = card.get("default_workspace")
             print(f"model {card.get('name')}, whole 640 x 480 frames, float32 bodies, {os.cpu_count()} CPUs, "
-                  f"{_compute(card)}")
-            print(f"{'case':15} {'points':>7} {'n':>3} {'p50 s':>7} {'p99 s':>7} {'parse':>6} {'prep':>6} "
+                  f"{_compute(card)}, server workspace {ws and (ws['lower'], ws['upper'])}")
+            print(f"{'case':16} {'points':>7} {'cloud':>7} {'n':>3} {'p50 s':>7} {'p99 s':>7} {'parse':>6} {'prep':>6} "
                   f"{'queue':>6} {'infer':>6} {'post':>6} {'grasps':>6}")
-            for r in full_frame(url, args.requests, args.token):
-                print(f"{r['case']:15} {r['points']:7d} {r['n']:3d} {r['p50']:7.3f} {r['p99']:7.3f} {r['parse']:6.3f} "
+            for r in full_frame(url, args.requests, args.token, server_workspace=ws is not None):
+                print(f"{r['case']:16} {r['points']:7d} {r['kept']:7.0f} {r['n']:3d} {r['p50']:7.3f} {r['p99']:7.3f} {r['parse']:6.3f} "
                       f"{r['preprocess']:6.3f} {r['queue']:6.3f} {r['inference']:6.3f} {r['postprocess']:6.3f} "
                       f"{r['grasps']:6.0f}")
             return 0

@@ -57,12 +57,15 @@ def _workspace(box: Box | None) -> Workspace | None:
     return None if box is None else Workspace(lower=box.lower, upper=box.upper)
 
 
-def model_arguments(call: DetectCall, default_gripper: str = "panda") -> tuple[dict[str, Any], DetectionConfig]:
+def model_arguments(
+    call: DetectCall, default_gripper: str = "panda", default_workspace: Workspace | None = None
+) -> tuple[dict[str, Any], DetectionConfig]:
     """``(keyword arguments of Detector.prepare, DetectionConfig)`` for a call.
 
     The gripper is the request's preset (default: ``default_gripper``, the one the served
     model was trained for) with its fields replaced by those given; ``palm_size``
-    overrides the preset's hand body in the collision check.
+    overrides the preset's hand body in the collision check. The crop is the request's
+    ``workspace``, else ``default_workspace`` (the server's ``workspace`` setting).
 
     Raises:
         InvalidInputError: a gripper that :class:`GripperSpec` refuses (field ``gripper``).
@@ -105,7 +108,7 @@ def model_arguments(call: DetectCall, default_gripper: str = "panda") -> tuple[d
         "camera_position": None if o.camera_position is None else np.asarray(o.camera_position, dtype=np.float64),
         "config": config,
         "num_centers": o.num_centers,
-        "workspace": _workspace(o.workspace),
+        "workspace": default_workspace if o.workspace is None else _workspace(o.workspace),
         "target": target,
     }
     return prepare, config

@@ -29,7 +29,9 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
+from orbitgrasp.model.cloud import Workspace
 from orbitgrasp.model.detection import DetectionConfig, Detector, Prepared
+from orbitgrasp.model.errors import EmptyCloudError
 from orbitgrasp.model.synthetic import synthetic_depth_scene
 
 from .batcher import Batcher, BatcherClosed, BatchInfo
@@ -95,6 +97,9 @@ class Predictor:
             (a caller may ask for less); later it gets :class:`DeadlineExceeded` (503).
         stall_after_s: a forward or worker stage running longer than this makes
             :meth:`problems` report a stall (``None``: four times ``request_timeout_s``).
+        default_workspace: the crop of the requests that send no workspace (the
+            ``workspace`` setting); the card (``/v1/model``) gains it as
+            ``default_workspace``.
     """
 
     def __init__(
@@ -111,11 +116,17 @@ class Predictor:
         workers: int = 2,
         request_timeout_s: float = 60.0,
         stall_after_s: float | None = None,
+        default_workspace: Workspace | None = None,
     ) -> None:
         if request_timeout_s <= 0:
             raise ValueError(f"request_timeout_s must be > 0, got {request_timeout_s}")
         self.detector = detector
-        self.card = card
+        self.default_workspace = default_workspace
+        self.card = {
+            **card,
+            "default_workspace": None if default_workspace is None
+            else {"lower": list(default_workspace.lower), "upper": list(default_workspace.upper)},
+        }
         self.metrics = metrics or Metrics()
         self.queue_size = queue_size
         self.retry_after_s = retry_after_s
@@ -165,6 +176,7 @@ class Predictor:
             retry_after_s=settings.retry_after_s,
             workers=settings.prepare_workers,
             request_timeout_s=settings.request_timeout_s,
+            default_workspace=settings.default_workspace(),
         )
 
     # ------------------------------------------------------------------ model
@@ -257,8 +269,18 @@ class Predictor:
 
     def _prepare(self, call: DetectCall) -> tuple[Prepared, DetectionConfig, float]:
         started = time.perf_counter()
-        kwargs, config = model_arguments(call, self.card.get("gripper", "panda"))
-        return self.detector.prepare(call.points, **kwargs), config, started
+        kwargs, config = model_arguments(call, self.card.get("gripper", "panda"), self.default_workspace)
+        try:
+            return self.detector.prepare(call.points, **kwargs), config, started
+        except EmptyCloudError:
+            ws = self.default_workspace
+            if ws is None or call.options.workspace is not None or ws.contains(call.points).any():
+                raise
+            raise EmptyCloudError(
+                f"no point of the {call.points.shape[0]} sent lies inside the server's workspace "
+                f"(lower {ws.lower}, upper {ws.upper}: the workspace setting); send a workspace to use another crop",
+                field="workspace",
+            ) from None
 
     def _end_preparing(self, _future: Future) -> None:
         with self._lock:

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from orbitgrasp.model.cloud import Workspace
 from orbitgrasp.model.cpu import usable_cores
 from orbitgrasp.model.default import BUNDLED_MODELS
 
@@ -49,6 +51,12 @@ class Settings(BaseSettings):
     torch_threads: int | None = Field(
         None, ge=1, description="torch intra-op threads (None: 1 when forward_workers > 1, else torch's default)"
     )
+    workspace: str | None = Field(
+        None,
+        description="the crop of every request that sends no workspace of its own, as 'x0,y0,z0,x1,y1,z1' "
+        "(metres, the frame of the clouds): for a fixed camera, set once here so that controllers can send "
+        "whole frames; a request's workspace replaces it; /v1/model says which is set",
+    )
     warm_up: bool = Field(True, description="one detection on a synthetic scene before /readyz says ready")
     viewer: bool = Field(False, description="serve the interactive 3-D viewer at /viewer (keep off in production)")
 
@@ -72,6 +80,32 @@ class Settings(BaseSettings):
         workers = self.forward_workers or usable_cores()
         threads = self.torch_threads if self.torch_threads is not None else (1 if workers > 1 else None)
         return workers, threads
+
+    @field_validator("workspace", mode="before")
+    @classmethod
+    def _parse_workspace(cls, value: object) -> object:
+        """Six comma-separated finite numbers with lower <= upper; blank means none."""
+        if value is None or (isinstance(value, str) and not value.strip()):
+            return None
+        if not isinstance(value, str):
+            raise ValueError("workspace must be 'x0,y0,z0,x1,y1,z1'")
+        parts = value.split(",")
+        try:
+            numbers = [float(v) for v in parts]
+        except ValueError:
+            numbers = []
+        if len(numbers) != 6 or not all(math.isfinite(v) for v in numbers):
+            raise ValueError(f"workspace must be six finite numbers 'x0,y0,z0,x1,y1,z1' (metres), got {value!r}")
+        if any(lo > hi for lo, hi in zip(numbers[:3], numbers[3:])):
+            raise ValueError(f"workspace lower corner {tuple(numbers[:3])} exceeds its upper corner {tuple(numbers[3:])}")
+        return ",".join(repr(v) for v in numbers)
+
+    def default_workspace(self) -> Workspace | None:
+        """The :attr:`workspace` setting as a :class:`~orbitgrasp.model.cloud.Workspace` (``None``: unset)."""
+        if self.workspace is None:
+            return None
+        v = [float(x) for x in self.workspace.split(",")]
+        return Workspace(lower=(v[0], v[1], v[2]), upper=(v[3], v[4], v[5]))
 
     @field_validator("token", mode="before")
     @classmethod
