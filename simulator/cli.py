@@ -22,6 +22,18 @@ def _raise_interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
+def _point_window(text: str) -> tuple[int, int]:
+    """``"700,800"`` -> ``(700, 800)``: two positive integers, the first not above the second."""
+    parts = text.split(",")
+    try:
+        lo, hi = (int(v) for v in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MIN,MAX (two integers), got {text!r}") from None
+    if not 1 <= lo <= hi:
+        raise argparse.ArgumentTypeError(f"expected 1 <= MIN <= MAX, got {text!r}")
+    return lo, hi
+
+
 def _scene_arguments(p: argparse.ArgumentParser, split: str) -> None:
     """The options benchmark and datagen share: scene, view, seed, objects, hand."""
     p.add_argument("--scene", choices=["pile", "packed"], default="pile")
@@ -95,6 +107,9 @@ def benchmark_parser() -> argparse.ArgumentParser:
     d.add_argument("--fewer-centers", action=argparse.BooleanOptionalAction, default=None,
                    help="centre on every eligible point where fewer than k are (the default; "
                    "--no-fewer-centers: plan nothing there)")
+    d.add_argument("--context-points", type=_point_window, default=None, metavar="MIN,MAX",
+                   help="the context window of a neighbourhood in points (default 700,800, the single-view "
+                   "reference and the training data's; the reference gives 800,900 for multi-view)")
     d.add_argument("--no-collision-check", action="store_true",
                    help="keep grasps whose hand meets the observed cloud (and the table)")
     d.add_argument("--approach-clearance", type=float, default=None,
@@ -144,7 +159,8 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
     planner = args.planner.strip().lower()
     if planner == "baseline":
         if (set(changes) - {"collision"} or args.num_centers is not None or args.precision is not None
-                or args.device is not None or args.min_center_height is not None or args.fewer_centers is not None):
+                or args.device is not None or args.min_center_height is not None or args.fewer_centers is not None
+                or args.context_points is not None):
             parser.error("of the detection options only --no-collision-check, --approach-clearance and "
                          "--max-checks-total apply to 'baseline'")
         return {"config": replace(BaselineConfig(), **changes)} if changes else {}
@@ -158,9 +174,11 @@ def _planner_options(args: argparse.Namespace, parser: argparse.ArgumentParser) 
         hood["min_center_height"] = args.min_center_height
     if args.fewer_centers is not None:
         hood["fewer_centers"] = args.fewer_centers
+    if args.context_points is not None:
+        hood["context_min"], hood["context_max"] = args.context_points
     if hood:
         if planner.startswith(("http://", "https://")):
-            parser.error("--min-center-height and --fewer-centers are the in-process model's")
+            parser.error("--min-center-height, --fewer-centers and --context-points are the in-process model's")
         from orbitgrasp.model.cloud import NeighbourhoodConfig
 
         options["neighbourhood"] = NeighbourhoodConfig(**hood)

@@ -150,17 +150,24 @@ def test_cli_neighbourhood_options_reach_the_model_planner_only() -> None:
 
     parser = benchmark_parser()
     assert "neighbourhood" not in _planner_options(parser.parse_args([]), parser)  # the detector's own
-    args = parser.parse_args(["--min-center-height", "0.01", "--no-fewer-centers"])
+    args = parser.parse_args(["--min-center-height", "0.01", "--no-fewer-centers", "--context-points", "800,900"])
     options = _planner_options(args, parser)
-    assert options["neighbourhood"] == NeighbourhoodConfig(min_center_height=0.01, fewer_centers=False)
+    assert options["neighbourhood"] == NeighbourhoodConfig(
+        min_center_height=0.01, fewer_centers=False, context_min=800, context_max=900
+    )
+    assert (NeighbourhoodConfig.multi_view().context_min, NeighbourhoodConfig.multi_view().context_max) == (800, 900)
     from orbitgrasp.simulator.planners import make_planner
 
     planner = make_planner("model", **options)
     assert planner.detector.neighbourhood_config == options["neighbourhood"]
     assert planner.detector.preprocess_config.workspace is not None  # the benchmark crop stays
     for spec in ("baseline", "http://127.0.0.1:9"):
+        for extra in (["--fewer-centers"], ["--context-points", "800,900"]):
+            with pytest.raises(SystemExit):
+                _planner_options(parser.parse_args(["--planner", spec, *extra]), parser)
+    for bad in ("900,800", "0,10", "800", "a,b"):
         with pytest.raises(SystemExit):
-            _planner_options(parser.parse_args(["--planner", spec, "--fewer-centers"]), parser)
+            parser.parse_args(["--context-points", bad])
 
 
 @pytest.mark.parametrize(
