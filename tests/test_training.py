@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from orbitgrasp.model.cloud import PreprocessConfig, preprocess
+from orbitgrasp.model.cloud import NeighbourhoodConfig, PreprocessConfig, preprocess
 from orbitgrasp.model.data.bundle import TrainingBundle
 from orbitgrasp.model.orbit import orbit_directions
 from orbitgrasp.model.synthetic import synthetic_depth_scene
@@ -462,3 +462,16 @@ def test_the_train_command_names_its_data_and_whether_it_resumes(tmp_path: Path,
     assert f"fingerprint {bundle.fingerprint()}" in err and "3 scenes (2 train, 1 held out)" in err and "new run" in err
     assert cli_main(argv) == 0
     assert "resuming at step 1" in capsys.readouterr().err
+
+
+def test_multi_view_scenes_get_the_multi_view_context_window(bundle: TrainingBundle) -> None:
+    """The reference's windows by the scene's view: 700-800 context points single view,
+    800-900 multi-view; a config given applies to every scene."""
+    scenes = [dict(s) for s in bundle.scenes]
+    scenes[1]["view"] = "multi"
+    mixed = replace(bundle, scenes=scenes)
+    sizes = {e.scene: len(e.points) for e in build_examples(mixed, np.arange(mixed.num_scenes))}
+    assert 800 <= sizes[1] <= 900
+    assert all(700 <= sizes[s] <= 800 for s in (0, 2))
+    fixed = build_examples(mixed, np.arange(mixed.num_scenes), config=NeighbourhoodConfig())
+    assert all(700 <= len(e.points) <= 800 for e in fixed)

@@ -84,22 +84,31 @@ def feasible_mask(bundle: TrainingBundle, min_angle_to_up_deg: float = 75.0) -> 
     return up_ok & (bundle.reason != REASONS.index("table"))
 
 
+def _view_config(view: str) -> NeighbourhoodConfig:
+    """The neighbourhoods of a scene of this view (``"single"`` or ``"multi"``)."""
+    return NeighbourhoodConfig.multi_view() if view == "multi" else NeighbourhoodConfig()
+
+
 def build_examples(
     bundle: TrainingBundle,
     scenes: np.ndarray,
     *,
     table_height: float = 0.05,
-    config: NeighbourhoodConfig = NeighbourhoodConfig(),
+    config: NeighbourhoodConfig | None = None,
     grasps: np.ndarray | None = None,
 ) -> list[Example]:
     """One example per (scene, object) with labels, in scene/object order.
 
-    ``grasps``: optional ``(G,)`` bool mask of the bundle's grasps to use (e.g.
-    :func:`feasible_mask`); the others are left out of the targets.
+    ``config``: the neighbourhoods of every scene; ``None`` (the default) follows each
+    scene's view, as the reference does: :class:`NeighbourhoodConfig` (a 700-800-point
+    context) for single-view scenes, :meth:`NeighbourhoodConfig.multi_view` (800-900) for
+    multi-view ones. ``grasps``: optional ``(G,)`` bool mask of the bundle's grasps to use
+    (e.g. :func:`feasible_mask`); the others are left out of the targets.
     """
     out: list[Example] = []
     use = np.ones(len(bundle.label), bool) if grasps is None else np.asarray(grasps, bool)
     for s in scenes.tolist():
+        scene_config = config if config is not None else _view_config(bundle.scenes[s].get("view", "single"))
         pts, nrm = bundle.cloud(s)
         sel = np.flatnonzero((bundle.grasp_scene == s) & use)
         for obj in np.unique(bundle.grasp_object[sel]).tolist():
@@ -107,7 +116,7 @@ def build_examples(
             rows_scene = bundle.grasp_row[g].astype(np.int64)
             centre = pts[np.unique(rows_scene)].mean(axis=0, keepdims=True)
             try:
-                hood = build_neighbourhoods(pts, nrm, table_height=table_height, config=config, centers=centre)
+                hood = build_neighbourhoods(pts, nrm, table_height=table_height, config=scene_config, centers=centre)
             except OrbitGraspError:
                 continue
             inner_rows = torch.nonzero(hood.inner).flatten()
