@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Literal
 
@@ -14,6 +13,18 @@ from orbitgrasp.model.cpu import usable_cores
 from orbitgrasp.model.default import BUNDLED_MODELS
 
 __all__ = ["Settings"]
+
+
+def _workspace_box(text: str) -> Workspace:
+    """``"x0,y0,z0,x1,y1,z1"`` (metres) as a :class:`Workspace`, which checks that the corners
+    are finite and ordered; ``ValueError`` naming the setting otherwise."""
+    try:
+        numbers = [float(v) for v in text.split(",")]
+    except ValueError:
+        numbers = []
+    if len(numbers) != 6:
+        raise ValueError(f"workspace must be six numbers 'x0,y0,z0,x1,y1,z1' (metres), got {text!r}")
+    return Workspace(lower=(numbers[0], numbers[1], numbers[2]), upper=(numbers[3], numbers[4], numbers[5]))
 
 
 class Settings(BaseSettings):
@@ -84,28 +95,17 @@ class Settings(BaseSettings):
     @field_validator("workspace", mode="before")
     @classmethod
     def _parse_workspace(cls, value: object) -> object:
-        """Six comma-separated finite numbers with lower <= upper; blank means none."""
+        """Six comma-separated numbers that make a :class:`Workspace`; blank means none."""
         if value is None or (isinstance(value, str) and not value.strip()):
             return None
         if not isinstance(value, str):
             raise ValueError("workspace must be 'x0,y0,z0,x1,y1,z1'")
-        parts = value.split(",")
-        try:
-            numbers = [float(v) for v in parts]
-        except ValueError:
-            numbers = []
-        if len(numbers) != 6 or not all(math.isfinite(v) for v in numbers):
-            raise ValueError(f"workspace must be six finite numbers 'x0,y0,z0,x1,y1,z1' (metres), got {value!r}")
-        if any(lo > hi for lo, hi in zip(numbers[:3], numbers[3:])):
-            raise ValueError(f"workspace lower corner {tuple(numbers[:3])} exceeds its upper corner {tuple(numbers[3:])}")
-        return ",".join(repr(v) for v in numbers)
+        _workspace_box(value)
+        return value.strip()
 
     def default_workspace(self) -> Workspace | None:
         """The :attr:`workspace` setting as a :class:`~orbitgrasp.model.cloud.Workspace` (``None``: unset)."""
-        if self.workspace is None:
-            return None
-        v = [float(x) for x in self.workspace.split(",")]
-        return Workspace(lower=(v[0], v[1], v[2]), upper=(v[3], v[4], v[5]))
+        return None if self.workspace is None else _workspace_box(self.workspace)
 
     @field_validator("token", mode="before")
     @classmethod

@@ -110,9 +110,9 @@ def test_a_requests_workspace_replaces_the_servers(cropping_server):
 @pytest.mark.parametrize(
     "value, message",
     [
-        ("1,2,3", "six finite numbers"),
-        ("0,0,0,1,1,nan", "six finite numbers"),
-        ("0,0,0.5,1,1,0.1", "exceeds its upper corner"),
+        ("1,2,3", "six numbers"),
+        ("0,0,0,1,1,nan", "must be finite"),
+        ("0,0,0.5,1,1,0.1", "lower (0.0, 0.0, 0.5) exceeds upper (1.0, 1.0, 0.1)"),
     ],
 )
 def test_a_bad_workspace_setting_stops_the_server_before_it_starts(value, message):

@@ -66,7 +66,7 @@ class Workspace:
             raise InvalidInputError("workspace bounds must be finite 3-tuples", field="workspace")
         if (lo > up).any():
             raise InvalidInputError(
-                f"workspace lower {tuple(lo)} exceeds upper {tuple(up)}", field="workspace"
+                f"workspace lower {tuple(lo.tolist())} exceeds upper {tuple(up.tolist())}", field="workspace"
             )
         object.__setattr__(self, "lower", tuple(float(v) for v in lo))
         object.__setattr__(self, "upper", tuple(float(v) for v in up))
